@@ -1,0 +1,72 @@
+"""``scps record``: drive highway-env with the DQN under the SCPS supervisor, log to MCAP."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+HELP = "record supervised rollouts of the DQN to MCAP logs (one file per configuration x experiment)"
+DEFAULT_OUT = Path("runs/record")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Declare the options of ``scps record``."""
+    from record.config import RunConfig
+
+    d = RunConfig()
+    add = parser.add_argument
+    add("--env", default=d.env, help="in-distribution | zero-shot | FILE.json of highway-env "
+        f"overrides ({d.env})")
+    add("--method", default=d.method, help="unsupervised | filter | naive | adaptive | fixed | "
+        f"projection ({d.method})")
+    add("--profile", default=d.profile, help=f"profile name or TOML path ({d.profile})")
+    add("--delta", type=float, default=d.delta, help=f"KL budget of adaptive ({d.delta})")
+    add("--beta", type=float, default=d.beta, help=f"temperature of fixed ({d.beta})")
+    add("--no-filter", action="store_true", help="no permissible-action filter (Table 5 ablation)")
+    add("--model", type=Path, default=d.model, help="SB3 DQN zip (the shipped model)")
+    add("--episodes", type=int, default=d.episodes, help=f"episodes per experiment ({d.episodes})")
+    add("--experiments", type=int, default=1, help="experiments per configuration (1)")
+    add("--seed", type=int, default=d.base_seed,
+        help=f"base seed; episode seed = (seed*10 + experiment)*1000 + episode ({d.base_seed})")
+    add("--workers", type=int, default=os.cpu_count() or 1,
+        help="processes simulating episodes (all cores)")
+    add("--out", type=Path, default=DEFAULT_OUT,
+        help=f"output directory, or X.mcap with one experiment ({DEFAULT_OUT})")
+    add("--sample", action="store_true", help="draw the action from the final distribution")
+    add("--temperature", type=float, default=d.temperature,
+        help=f"softmax temperature of the base policy ({d.temperature})")
+    add("--grid", default=None,
+        help="'paper' (Tables 2, 3, 5 and the Fig. 3 sweep) or a grid TOML file")
+    add("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``scps record``."""
+    from record.config import RunConfig, Task, task_path
+    from record.grid import resolve_grid
+    from record.run import run_tasks, summary_table
+    from scps.errors import ScpsError
+
+    base = RunConfig(env=args.env, method=args.method, profile=args.profile, delta=args.delta,
+                     beta=args.beta, filter=not args.no_filter, model=args.model,
+                     episodes=args.episodes, base_seed=args.seed, temperature=args.temperature,
+                     sample=args.sample)
+    configs = resolve_grid(args.grid, base) if args.grid else [base]
+    if args.experiments < 1:
+        raise ScpsError(f"--experiments must be >= 1, got {args.experiments}")
+    if args.workers < 1:
+        raise ScpsError(f"--workers must be >= 1, got {args.workers}")
+    single_file = args.out.suffix == ".mcap"
+    if single_file and (len(configs) > 1 or args.experiments > 1):
+        raise ScpsError("--out X.mcap takes one configuration and one experiment; "
+                        "give a directory instead")
+    tasks = [Task(c, k, args.out if single_file else task_path(args.out, c, k))
+             for c in configs for k in range(args.experiments)]
+    summaries = run_tasks(tasks, workers=args.workers, progress=not args.no_progress)
+    print(summary_table(summaries))
+    written = [s.task.path for s in summaries if not s.skipped]
+    skipped = sum(s.skipped for s in summaries)
+    print(f"{len(written)} log(s) written under {args.out}" +
+          (f", {skipped} already complete and skipped" if skipped else ""))
+    return 0

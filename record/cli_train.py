@@ -1,0 +1,43 @@
+"""``scps train``: train the base DQN with the paper's hyper-parameters."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "train the base DQN (paper's Table 4) with checkpoints and --resume"
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Declare the options of ``scps train``."""
+    from record.train import TrainConfig
+
+    d = TrainConfig()
+    parser.add_argument("--out", type=Path, default=d.out, help=f"output directory ({d.out})")
+    parser.add_argument("--timesteps", type=int, default=d.timesteps,
+                        help=f"total environment steps ({d.timesteps})")
+    parser.add_argument("--seed", type=int, default=d.seed, help=f"random seed ({d.seed})")
+    parser.add_argument("--n-envs", type=int, default=d.n_envs,
+                        help="parallel environments (subprocesses when > 1); gradient steps per "
+                        f"update scale with it to keep one update per transition ({d.n_envs})")
+    parser.add_argument("--env", default=d.env, help=f"training environment ({d.env})")
+    parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
+                        help=f"steps between checkpoints ({d.checkpoint_every})")
+    parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    parser.add_argument("--torch-threads", type=int, default=d.torch_threads,
+                        help=f"torch CPU threads ({d.torch_threads})")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``scps train``."""
+    import time
+
+    from record.train import TrainConfig, train
+
+    config = TrainConfig(out=args.out, timesteps=args.timesteps, seed=args.seed,
+                         n_envs=args.n_envs, env=args.env, checkpoint_every=args.checkpoint_every,
+                         resume=args.resume, torch_threads=args.torch_threads)
+    start = time.perf_counter()
+    model_path = train(config)
+    print(f"model written to {model_path} ({time.perf_counter() - start:.0f} s)")
+    return 0

@@ -1,0 +1,112 @@
+"""One recording configuration, its episode seeds and its place on disk."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from scps.errors import ScpsError
+from scps.shaping import METHODS
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_MODEL = REPO_ROOT / "data" / "models" / "highway_dqn" / "model.zip"
+#: the authors' base seed: episode seed = (239 * 10 + experiment) * 1000 + episode
+AUTHORS_BASE_SEED = 239
+
+
+def episode_seed(base_seed: int, experiment: int, episode: int) -> int:
+    """The reset seed of one episode: ``(base_seed * 10 + experiment) * 1000 + episode``.
+
+    With the default base seed 239 this is the authors' scheme, so their runs replay seed for
+    seed. Experiments 0-9 and episodes 0-999 never collide.
+    """
+    return (base_seed * 10 + experiment) * 1000 + episode
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that determines what one log file records (apart from the experiment index).
+
+    Attributes:
+        env: ``in-distribution``, ``zero-shot`` or a JSON file of highway-env overrides.
+        method: shaping method (scps.shaping.METHODS).
+        profile: shipped profile name or TOML path.
+        delta: KL budget of ``adaptive``.
+        beta: temperature of ``fixed``.
+        filter: apply the permissible-action filter (False = Table 5 ablation).
+        model: SB3 DQN zip.
+        episodes: episodes per experiment.
+        base_seed: base of the episode-seed scheme (:func:`episode_seed`).
+        temperature: softmax temperature turning Q-values into the base distribution.
+        sample: draw the executed action from the final distribution instead of its arg-max.
+    """
+
+    env: str = "in-distribution"
+    method: str = "adaptive"
+    profile: str = "cautious"
+    delta: float = 0.1
+    beta: float = 0.1
+    filter: bool = True
+    model: Path = DEFAULT_MODEL
+    episodes: int = 100
+    base_seed: int = AUTHORS_BASE_SEED
+    temperature: float = 1.0
+    sample: bool = False
+
+    def validate(self) -> None:
+        """Raise ScpsError naming the first bad option."""
+        if self.method not in METHODS:
+            raise ScpsError(f"unknown method {self.method!r}: choose one of {', '.join(METHODS)}")
+        for name in ("delta", "beta", "temperature"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ScpsError(f"--{name} must be a finite number > 0, got {value}")
+        if not 1 <= self.episodes <= 1000:
+            raise ScpsError(f"--episodes must be in 1..1000, got {self.episodes}")
+
+    def slug(self) -> str:
+        """Directory name of this configuration (see docs/log-format.md, 'Layout')."""
+        env = Path(self.env).stem
+        profile = Path(self.profile).stem
+        method = self.method if self.filter else f"{self.method}-nofilter"
+        parts = [env, method, profile]
+        if self.method == "adaptive":
+            parts.append(f"delta{self.delta:g}")
+        if self.method == "fixed":
+            parts.append(f"beta{self.beta:g}")
+        if self.temperature != 1.0:
+            parts.append(f"temp{self.temperature:g}")
+        if self.sample:
+            parts.append("sample")
+        return "__".join(parts)
+
+    def to_json(self) -> str:
+        """Canonical JSON of the configuration (paths as strings)."""
+        return json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()},
+                          sort_keys=True)
+
+    def with_(self, **changes: Any) -> RunConfig:
+        """A copy with some fields changed."""
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class Task:
+    """One (configuration, experiment): the unit of work, written to its own file."""
+
+    config: RunConfig
+    experiment: int
+    path: Path
+
+    def seeds(self) -> list[int]:
+        """The reset seeds of this task's episodes, in order."""
+        return [episode_seed(self.config.base_seed, self.experiment, e)
+                for e in range(self.config.episodes)]
+
+
+def task_path(out_dir: Path, config: RunConfig, experiment: int) -> Path:
+    """``OUT/<config slug>/exp<k>.mcap``."""
+    return out_dir / config.slug() / f"exp{experiment}.mcap"

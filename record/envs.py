@@ -1,0 +1,84 @@
+"""The paper's highway-env environments, as plain configuration dictionaries.
+
+The in-distribution environment is ``highway-fast-v0`` with the overrides of cost-semantics.md
+(4 lanes, 20 vehicles, 30 s, 15 Hz simulation, 1 Hz policy, collision reward -1, high-speed
+reward 0.4 over [20, 30] m/s, no right-lane reward). The zero-shot environment is the same road
+with 6 lanes and 50 vehicles. Any other environment is a JSON file of overrides applied on top of
+the in-distribution configuration.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+ENV_ID = "highway-fast-v0"
+
+IN_DISTRIBUTION: dict[str, Any] = {
+    "lanes_count": 4,
+    "vehicles_count": 20,
+    "duration": 30,  # s
+    "simulation_frequency": 15,  # Hz
+    "policy_frequency": 1,  # Hz: one policy step = 1 s of driving
+    "collision_reward": -1.0,
+    "high_speed_reward": 0.4,
+    "right_lane_reward": 0.0,
+    "reward_speed_range": [20, 30],  # m/s
+}
+
+ZERO_SHOT: dict[str, Any] = {**IN_DISTRIBUTION, "lanes_count": 6, "vehicles_count": 50}
+
+NAMED_ENVS: dict[str, dict[str, Any]] = {"in-distribution": IN_DISTRIBUTION, "zero-shot": ZERO_SHOT}
+
+
+class EnvSpecError(ValueError):
+    """An environment name or override file that cannot be used."""
+
+
+def resolve_env(spec: str) -> tuple[str, dict[str, Any]]:
+    """Turn ``--env`` into a (name, highway-env config) pair.
+
+    Args:
+        spec: ``"in-distribution"``, ``"zero-shot"`` or the path of a JSON object of
+            highway-env config overrides (applied on top of the in-distribution config).
+
+    Returns:
+        The environment's short name and its full override dictionary.
+
+    Raises:
+        EnvSpecError: unknown name, missing or malformed file.
+    """
+    if spec in NAMED_ENVS:
+        return spec, copy.deepcopy(NAMED_ENVS[spec])
+    path = Path(spec)
+    if not path.suffix == ".json":
+        raise EnvSpecError(
+            f"unknown environment {spec!r}: use one of {sorted(NAMED_ENVS)} or a .json file"
+        )
+    try:
+        overrides = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise EnvSpecError(f"environment file {spec!r} does not exist") from None
+    except json.JSONDecodeError as err:
+        raise EnvSpecError(f"environment file {spec!r} is not valid JSON: {err}") from None
+    if not isinstance(overrides, dict):
+        raise EnvSpecError(f"environment file {spec!r} must hold a JSON object of overrides")
+    return path.stem, {**copy.deepcopy(IN_DISTRIBUTION), **overrides}
+
+
+def make_env(config: dict[str, Any], *, render: bool = False) -> Any:
+    """Create the highway-env environment (imports gymnasium and highway-env lazily).
+
+    Args:
+        config: highway-env config overrides, e.g. from :func:`resolve_env`.
+        render: create it with ``render_mode="rgb_array"``.
+
+    Returns:
+        A gymnasium environment.
+    """
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+
+    return gym.make(ENV_ID, config=copy.deepcopy(config), render_mode="rgb_array" if render else None)

@@ -1,0 +1,328 @@
+"""Writing and reading SCPS MCAP logs.
+
+One file holds one (configuration, experiment): the ``scps.run`` metadata record, then per
+finished episode one ``/scps/step`` message per policy step followed by one ``/scps/episode``
+message, flushed together as one zstd chunk. A writer killed at any moment therefore leaves a
+file whose finished episodes are intact; the reader reports the torn tail as incomplete.
+
+The episode message repeats the episode's steps as typed columns (``Column`` records holding
+little-endian arrays): :func:`read_columns` loads a whole log from those alone, which is what makes
+analysis fast. :func:`iter_steps` decodes the step messages one by one, the plain path that
+tests compare the columns against.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from record import schema
+from scps.errors import ScpsError
+
+PARTIAL_SUFFIX = ".partial"
+_CHUNK_SIZE = 64 * 1024 * 1024  # bytes; never reached by one episode: chunks end at flush()
+
+#: per-step scalar fields of Step, with their column dtype
+SCALAR_FIELDS: dict[str, str] = {
+    "episode": "<u4", "step": "<u4", "is_first": "|b1", "is_last": "|b1", "is_terminal": "|b1",
+    "sim_time_s": "<f8", "beta": "<f8", "kl": "<f8", "branch": "<i1", "action": "<u4",
+    "reward": "<f8", "speed": "<f8", "crashed": "|b1", "ttc_front": "<f8", "seed": "<u8",
+    "truncated": "|b1",
+}
+#: per-step per-action fields of Step, (T, K) float64 columns
+ACTION_FIELDS: tuple[str, ...] = (
+    "q_values", "probs_base", "probs_filtered", "probs_shaped", "violation", "cost",
+    *schema.CONSTRAINT_FIELDS, *schema.NORM_FIELDS,
+)
+#: scene fields per vehicle (ragged: concatenated over steps, with scene_count giving lengths)
+SCENE_VEHICLE_FIELDS: dict[str, str] = {
+    "x_m": "<f8", "y_m": "<f8", "vx_mps": "<f8", "speed_mps": "<f8", "heading_rad": "<f8",
+    "lane": "<i4", "target_lane": "<i4",
+}
+#: scene fields per step
+SCENE_STEP_FIELDS: dict[str, str] = {
+    "ego": "<u4", "lanes_count": "<u4", "lane_width_m": "<f8", "vehicle_length_m": "<f8",
+}
+
+
+class LogError(ScpsError):
+    """A file that is not a readable SCPS log of a supported schema version."""
+
+
+# ----------------------------------------------------------------------------------- columns
+def encode_column(name: str, values: np.ndarray) -> Any:
+    """One ``Column`` message holding ``values`` as little-endian bytes."""
+    arr = np.ascontiguousarray(values)
+    dtype = arr.dtype.newbyteorder("<") if arr.dtype.byteorder == ">" else arr.dtype
+    arr = arr.astype(dtype, copy=False)
+    return schema.Column(name=name, dtype=arr.dtype.str, shape=list(arr.shape), data=arr.tobytes())
+
+
+def decode_column(column: Any) -> np.ndarray:
+    """The array of a ``Column`` message (read-only view on its bytes)."""
+    return np.frombuffer(column.data, dtype=np.dtype(column.dtype)).reshape(tuple(column.shape))
+
+
+# ----------------------------------------------------------------------------------- writing
+@dataclass
+class EpisodeRecord:
+    """Everything logged for one finished episode, as arrays over its T steps.
+
+    Attributes:
+        columns: step columns: every key of SCALAR_FIELDS -> (T,), ACTION_FIELDS -> (T, K),
+            ``observation`` -> (T, *obs_shape) float32, ``scene_count`` -> (T,) vehicles per step,
+            ``scene_<f>`` for SCENE_VEHICLE_FIELDS -> (sum(scene_count),), SCENE_STEP_FIELDS -> (T,),
+            ``scene_target_speeds_mps`` -> (T, S).
+        summary: the Episode message's scalar fields (episode, seed, length, crashed, truncated,
+            return, cost, violations, mean_speed).
+    """
+
+    columns: dict[str, np.ndarray]
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def _step_messages(columns: Mapping[str, np.ndarray]) -> Iterator[Any]:
+    counts = columns["scene_count"]
+    offsets = np.concatenate([[0], np.cumsum(counts.astype(np.int64))])
+    obs = columns["observation"]
+    for t in range(len(counts)):
+        lo, hi = offsets[t], offsets[t + 1]
+        scene = schema.MESSAGE_CLASSES["Scene"](
+            **{f: columns[f"scene_{f}"][lo:hi].tolist() for f in SCENE_VEHICLE_FIELDS},
+            **{f: columns[f"scene_{f}"][t].item() for f in SCENE_STEP_FIELDS},
+            target_speeds_mps=columns["scene_target_speeds_mps"][t].tolist(),
+        )
+        yield schema.Step(
+            **{f: columns[f][t].item() for f in SCALAR_FIELDS},
+            **{f: columns[f][t].tolist() for f in ACTION_FIELDS},
+            observation=schema.MESSAGE_CLASSES["Tensor"](
+                values=obs[t].ravel().tolist(), shape=list(obs.shape[1:])),
+            scene=scene,
+        )
+
+
+class LogWriter:
+    """Context manager writing one SCPS log; the file gets its final name only when complete.
+
+    Example::
+
+        with LogWriter(path, run_metadata) as log:
+            for record in episodes:
+                log.write_episode(record)
+            log.mark_complete()
+
+    While open, the data goes to ``<path>.partial``; ``mark_complete()`` plus a clean exit
+    renames it to ``path``. An exception inside the block finishes the partial file (so it stays
+    readable) and leaves it under the ``.partial`` name.
+    """
+
+    def __init__(self, path: Path, run_metadata: Mapping[str, str], *, dt_s: float = 1.0) -> None:
+        self.path = Path(path)
+        self.partial = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        self._metadata = {"schema_version": str(schema.SCHEMA_VERSION), **run_metadata}
+        self._dt_ns = round(dt_s * 1e9)
+        self._time_ns = 0
+        self._complete = False
+
+    def __enter__(self) -> LogWriter:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._stream = self.partial.open("wb")
+        self._writer = Writer(self._stream, chunk_size=_CHUNK_SIZE,
+                              compression=CompressionType.ZSTD)
+        self._writer.start(profile="scps", library=f"scps-log v{schema.SCHEMA_VERSION}")
+        self._channels = {}
+        for topic, message in ((schema.STEP_TOPIC, "Step"), (schema.EPISODE_TOPIC, "Episode")):
+            schema_id = self._writer.register_schema(
+                name=f"{schema.PACKAGE}.{message}", encoding="protobuf",
+                data=schema.file_descriptor_set(message))
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="protobuf", schema_id=schema_id)
+        self._writer.add_metadata(schema.RUN_METADATA, dict(self._metadata))
+        self._writer.flush()
+        self._stream.flush()
+        return self
+
+    def write_episode(self, record: EpisodeRecord) -> None:
+        """Append one finished episode (its steps, then its summary) and flush it to disk."""
+        last_ns = self._time_ns
+        for sequence, message in enumerate(_step_messages(record.columns)):
+            last_ns = self._time_ns + sequence * self._dt_ns
+            self._writer.add_message(self._channels[schema.STEP_TOPIC], log_time=last_ns,
+                                     data=message.SerializeToString(), publish_time=last_ns,
+                                     sequence=sequence)
+        episode = schema.Episode(
+            **record.summary,
+            columns=[encode_column(name, values) for name, values in record.columns.items()])
+        self._writer.add_message(self._channels[schema.EPISODE_TOPIC], log_time=last_ns,
+                                 data=episode.SerializeToString(), publish_time=last_ns,
+                                 sequence=int(record.summary["episode"]))
+        self._time_ns = last_ns + self._dt_ns
+        self._writer.flush()
+        self._stream.flush()
+
+    def mark_complete(self) -> None:
+        """Declare every planned episode written; the file is renamed on exit."""
+        self._complete = True
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self._writer.finish()
+        self._stream.close()
+        if exc_type is None and self._complete:
+            self.partial.replace(self.path)
+
+
+# ----------------------------------------------------------------------------------- reading
+@dataclass
+class LogContents:
+    """What :func:`read_log` found in a file.
+
+    Attributes:
+        path: the file.
+        metadata: the ``scps.run`` record (str -> str).
+        episodes: the decoded ``Episode`` messages, in file order.
+        incomplete_steps: step messages after the last finished episode (a killed writer's
+            unfinished episode): they are not part of any result.
+        truncated: the file ends without a footer (its writer was killed or is still running).
+    """
+
+    path: Path
+    metadata: dict[str, str]
+    episodes: list[Any]
+    incomplete_steps: int
+    truncated: bool
+
+    @property
+    def incomplete_episodes(self) -> int:
+        """1 if a started but unfinished episode was left out, else 0."""
+        return int(self.incomplete_steps > 0)
+
+
+def _records(path: Path) -> Iterator[Any]:
+    """Yield records; raise _Torn at a torn tail after at least the header was read."""
+    with path.open("rb") as handle:
+        reader = StreamReader(handle, validate_crcs=True)
+        yield from reader.records
+
+
+def _check_metadata(path: Path, meta: Metadata | None) -> dict[str, str]:
+    if meta is None:
+        raise LogError(f"{path}: not an SCPS log (no '{schema.RUN_METADATA}' metadata record)")
+    version = meta.metadata.get("schema_version", "")
+    if version != str(schema.SCHEMA_VERSION):
+        raise LogError(f"{path}: unsupported SCPS log schema version {version!r} "
+                       f"(this reader supports {schema.SCHEMA_VERSION})")
+    return dict(meta.metadata)
+
+
+def _scan(path: Path, *, want_steps: bool) -> Iterator[tuple[str, Any]]:
+    """Yield ("meta", dict) first, then ("step", bytes) / ("episode", bytes), then ("end", torn)."""
+    channels: dict[int, str] = {}
+    meta_sent = False
+    torn = False
+    try:
+        for record in _records(path):
+            if isinstance(record, Schema):
+                if record.encoding != "protobuf" or not record.name.startswith("scps.log."):
+                    raise LogError(f"{path}: not an SCPS log (schema {record.name!r})")
+            elif isinstance(record, Channel):
+                channels[record.id] = record.topic
+            elif isinstance(record, Metadata) and record.name == schema.RUN_METADATA:
+                meta_sent = True
+                yield "meta", _check_metadata(path, record)
+            elif isinstance(record, Message):
+                if not meta_sent:
+                    yield "meta", _check_metadata(path, None)
+                topic = channels.get(record.channel_id)
+                if topic == schema.EPISODE_TOPIC or (want_steps and topic == schema.STEP_TOPIC):
+                    yield ("episode" if topic == schema.EPISODE_TOPIC else "step"), record.data
+                elif topic == schema.STEP_TOPIC:
+                    yield "step", b""
+    except LogError:
+        raise
+    except (McapError, EOFError, ValueError, OSError, KeyError, IndexError) as err:
+        if not meta_sent:
+            raise LogError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})") \
+                from None
+        torn = True
+    if not meta_sent:
+        yield "meta", _check_metadata(path, None)
+    yield "end", torn
+
+
+def read_log(path: str | Path) -> LogContents:
+    """Read a log's metadata and finished episodes (with their step columns).
+
+    Raises:
+        LogError: missing file, not MCAP, not an SCPS log, unsupported schema version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise LogError(f"{path}: no such log file")
+    metadata: dict[str, str] = {}
+    episodes: list[Any] = []
+    pending = 0
+    torn = False
+    for kind, payload in _scan(path, want_steps=False):
+        if kind == "meta":
+            metadata = payload
+        elif kind == "step":
+            pending += 1
+        elif kind == "episode":
+            episodes.append(schema.Episode.FromString(payload))
+            pending = 0
+        else:
+            torn = payload
+    return LogContents(path, metadata, episodes, pending, torn)
+
+
+def episode_columns(episode: Any) -> dict[str, np.ndarray]:
+    """The step columns of one decoded Episode message."""
+    return {column.name: decode_column(column) for column in episode.columns}
+
+
+def read_columns(path: str | Path) -> tuple[LogContents, dict[str, np.ndarray]]:
+    """All finished episodes' step columns of a log, concatenated over steps.
+
+    Returns:
+        The log contents and a dict of arrays with the layout of :class:`EpisodeRecord` columns
+        (scene fields ragged, with ``scene_count``).
+    """
+    contents = read_log(path)
+    per_episode = [episode_columns(e) for e in contents.episodes]
+    if not per_episode:
+        return contents, {}
+    return contents, {name: np.concatenate([c[name] for c in per_episode])
+                      for name in per_episode[0]}
+
+
+def iter_steps(path: str | Path) -> Iterator[Any]:
+    """Decode every ``/scps/step`` message of a log, one by one, in file order (the plain path).
+
+    Steps of an unfinished episode at a torn tail are included; check ``is_last`` / the episode
+    messages to tell them apart.
+    """
+    for kind, payload in _scan(Path(path), want_steps=True):
+        if kind == "step":
+            yield schema.Step.FromString(payload)
+
+
+def run_config(metadata: Mapping[str, str]) -> dict[str, Any]:
+    """The configuration part of ``scps.run`` metadata, with JSON-encoded values decoded."""
+    out: dict[str, Any] = {}
+    for key, value in metadata.items():
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out

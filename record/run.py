@@ -1,0 +1,270 @@
+"""Run recording tasks: resume, parallel episodes, one MCAP file per task, a summary.
+
+Tasks are independent (one configuration and experiment, one output file), so any executor can
+run them: :func:`record_task` records one task sequentially (what a cluster engine would call);
+:func:`run_tasks` is the local executor, which spreads the *episodes* of all pending tasks over
+``workers`` processes and writes each file in episode order from the parent, so the step payloads
+are byte-identical whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import platform
+import subprocess
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any
+
+from record.config import REPO_ROOT, RunConfig, Task
+from record.envs import resolve_env
+from record.logfile import EpisodeRecord, LogError, LogWriter, read_log
+from scps.errors import ScpsError
+from scps.profiles import load_profile, profile_to_toml
+
+_PACKAGES = ("numpy", "scipy", "torch", "stable-baselines3", "highway-env", "gymnasium", "mcap",
+             "protobuf")
+
+
+# ------------------------------------------------------------------------------ metadata
+@lru_cache(maxsize=1)
+def git_commit() -> str:
+    """The project's git commit (``unknown`` outside a checkout), ``+dirty`` if modified."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True,
+                                text=True, check=True, timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=REPO_ROOT, capture_output=True, text=True, timeout=5).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return commit + ("+dirty" if dirty.strip() else "")
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that determine a recording."""
+    versions = {"python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def run_metadata(task: Task, model_sha256: str) -> dict[str, str]:
+    """The ``scps.run`` metadata record of one task (all values strings)."""
+    config = task.config
+    env_name, env_config = resolve_env(config.env)
+    profile = load_profile(config.profile)
+    return {
+        "config": config.to_json(),
+        "method": config.method,
+        "filter": json.dumps(config.filter),
+        "delta": repr(config.delta),
+        "beta": repr(config.beta),
+        "profile": profile.name,
+        "profile_toml": profile_to_toml(profile),
+        "env": env_name,
+        "env_config": json.dumps(env_config, sort_keys=True),
+        "model_path": str(config.model),
+        "model_sha256": model_sha256,
+        "base_seed": str(config.base_seed),
+        "experiment": str(task.experiment),
+        "episodes": str(config.episodes),
+        "seed_scheme": "(base_seed * 10 + experiment) * 1000 + episode",
+        "temperature": repr(config.temperature),
+        "action_selection": "sample" if config.sample else "argmax",
+        "package_versions": json.dumps(package_versions(), sort_keys=True),
+        "git_commit": git_commit(),
+    }
+
+
+# ------------------------------------------------------------------------------ resume
+def task_status(task: Task) -> str:
+    """``done`` (a complete log of this configuration exists) or ``todo``.
+
+    Raises:
+        ScpsError: the output exists but is not an SCPS log, or records another configuration.
+    """
+    if not task.path.exists():
+        return "todo"
+    try:
+        contents = read_log(task.path)
+    except LogError as err:
+        raise ScpsError(f"output {task.path} exists and is not a usable SCPS log ({err}); "
+                        "refusing to overwrite it") from None
+    recorded = contents.metadata.get("config")
+    if recorded != task.config.to_json() or contents.metadata.get("experiment") != str(
+            task.experiment):
+        raise ScpsError(f"output {task.path} holds another configuration; "
+                        "choose another --out or remove it")
+    if len(contents.episodes) != task.config.episodes or contents.truncated:
+        raise ScpsError(f"output {task.path} is an incomplete log; remove it to record again")
+    return "done"
+
+
+# ------------------------------------------------------------------------------ workers
+@lru_cache(maxsize=4)
+def _env_for(env_spec: str) -> Any:
+    from record.envs import make_env
+
+    return make_env(resolve_env(env_spec)[1])
+
+
+@lru_cache(maxsize=4)
+def _policy_for(model: Path) -> Any:
+    from record.policy import load_policy
+
+    return load_policy(model)
+
+
+@lru_cache(maxsize=64)
+def _supervisor_for(config: RunConfig) -> Any:
+    from record.rollout import Supervisor
+
+    return Supervisor.from_config(config)
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def simulate(job: tuple[Task, int]) -> EpisodeRecord:
+    """Simulate episode ``job[1]`` of task ``job[0]`` (cached env, model and supervisor)."""
+    from record.rollout import simulate_episode
+
+    task, episode = job
+    return simulate_episode(_env_for(task.config.env), _policy_for(task.config.model),
+                            _supervisor_for(task.config), task, episode)
+
+
+def _episode_results(jobs: Sequence[tuple[Task, int]], workers: int) -> Iterator[EpisodeRecord]:
+    if workers <= 1:
+        _init_worker()
+        yield from map(simulate, jobs)
+        return
+    context = mp.get_context("spawn")
+    with context.Pool(workers, initializer=_init_worker) as pool:
+        yield from pool.imap(simulate, jobs, chunksize=1)
+
+
+# ------------------------------------------------------------------------------ running
+@dataclass
+class TaskSummary:
+    """Totals of one finished task, for the summary table."""
+
+    task: Task
+    episodes: int = 0
+    steps: int = 0
+    collisions: int = 0
+    cost: float = 0.0
+    speed_sum: float = 0.0
+    dt_s: float = 1.0
+    skipped: bool = False
+    records: list[dict[str, Any]] = field(default_factory=list)
+
+    def add(self, record: EpisodeRecord) -> None:
+        """Count one episode."""
+        self.episodes += 1
+        self.steps += int(record.summary["length"])
+        self.collisions += int(record.summary["crashed"])
+        self.cost += float(record.summary["cost"])
+        self.speed_sum += float(record.columns["speed"].sum())
+
+
+def validate_tasks(tasks: Sequence[Task]) -> dict[Path, str]:
+    """Check every input before any simulation; return model sha256 per model path."""
+    from record.policy import load_policy
+
+    hashes: dict[Path, str] = {}
+    for task in tasks:
+        task.config.validate()
+        resolve_env(task.config.env)
+        load_profile(task.config.profile)
+        if task.config.model not in hashes:
+            hashes[task.config.model] = load_policy(task.config.model).sha256
+    paths = [t.path for t in tasks]
+    if len(set(paths)) != len(paths):
+        raise ScpsError("two tasks would write the same output file")
+    return hashes
+
+
+def run_tasks(tasks: Sequence[Task], *, workers: int = 1, progress: bool = True) -> list[TaskSummary]:
+    """Record every task not already complete on disk.
+
+    Args:
+        tasks: the tasks, each with its own output path.
+        workers: processes simulating episodes (1 = in this process).
+        progress: show a progress bar (episodes/s and ETA).
+
+    Returns:
+        One summary per task, in order (``skipped`` for tasks already done).
+    """
+    from tqdm import tqdm
+
+    hashes = validate_tasks(tasks)
+    summaries = [TaskSummary(t, skipped=task_status(t) == "done") for t in tasks]
+    pending = [s for s in summaries if not s.skipped]
+    jobs = [(s.task, e) for s in pending for e in range(s.task.config.episodes)]
+    bar = tqdm(total=len(jobs), unit="episode", desc="record", disable=not progress,
+               dynamic_ncols=True)
+    results = _episode_results(jobs, workers)
+    try:
+        for summary in pending:
+            _record_one(summary, hashes[summary.task.config.model], results, bar)
+    finally:
+        bar.close()
+        close = getattr(results, "close", None)
+        if close:
+            close()
+    return summaries
+
+
+def _record_one(summary: TaskSummary, model_sha256: str, results: Iterable[EpisodeRecord],
+                bar: Any) -> None:
+    task = summary.task
+    _, env_config = resolve_env(task.config.env)
+    summary.dt_s = 1.0 / float(env_config.get("policy_frequency", 1))
+    iterator = iter(results)
+    with LogWriter(task.path, run_metadata(task, model_sha256), dt_s=summary.dt_s) as log:
+        for _ in range(task.config.episodes):
+            record = next(iterator)
+            log.write_episode(record)
+            summary.add(record)
+            bar.update(1)
+            bar.set_postfix_str(task.config.slug()[:40])
+        log.mark_complete()
+
+
+def record_task(task: Task) -> TaskSummary:
+    """Record one task sequentially in this process (the executor-independent unit of work)."""
+    return run_tasks([task], workers=1, progress=False)[0]
+
+
+def summary_table(summaries: Sequence[TaskSummary]) -> str:
+    """A plain-text table: per configuration, episodes, collisions/h, cost/h, mean speed."""
+    by_config: dict[str, list[TaskSummary]] = {}
+    for summary in summaries:
+        by_config.setdefault(summary.task.config.slug(), []).append(summary)
+    header = f"{'configuration':<52} {'episodes':>8} {'steps':>7} {'coll/h':>8} {'cost/h':>9} " \
+             f"{'speed m/s':>9}"
+    lines = [header, "-" * len(header)]
+    for slug, group in by_config.items():
+        done = [s for s in group if not s.skipped]
+        if not done:
+            lines.append(f"{slug:<52} {'(already recorded: see scps analyze)':>44}")
+            continue
+        steps = sum(s.steps for s in done)
+        hours = steps * done[0].dt_s / 3600.0
+        lines.append(
+            f"{slug:<52} {sum(s.episodes for s in done):>8} {steps:>7} "
+            f"{sum(s.collisions for s in done) / hours:>8.2f} "
+            f"{sum(s.cost for s in done) / hours:>9.1f} "
+            f"{sum(s.speed_sum for s in done) / steps:>9.2f}")
+    return "\n".join(lines)

@@ -1,0 +1,100 @@
+"""Scenes between the simulator, the log and the core.
+
+A log stores each step's scene *ragged*: the vehicles of all steps concatenated (``scene_x_m``
+etc.) with ``scene_count`` vehicles per step. :func:`scenes_from_columns` turns that into the
+core's padded :class:`scps.scene.SceneBatch`. The recorder builds the live scene through the same
+function, so costs recomputed from a log are computed from exactly the arrays the supervisor saw.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from scps.scene import SceneBatch
+
+#: ragged per-vehicle columns (without the ``scene_`` prefix) and their dtypes
+VEHICLE_COLUMNS: dict[str, Any] = {
+    "x_m": np.float64, "y_m": np.float64, "vx_mps": np.float64, "speed_mps": np.float64,
+    "heading_rad": np.float64, "lane": np.int32, "target_lane": np.int32,
+}
+#: per-step columns (without the ``scene_`` prefix) and their dtypes
+STEP_COLUMNS: dict[str, Any] = {
+    "ego": np.uint32, "lanes_count": np.uint32, "lane_width_m": np.float64,
+    "vehicle_length_m": np.float64,
+}
+
+
+def _padded_index(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, slot) of every ragged entry in an (N, max(counts)) padded array."""
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rows = np.repeat(np.arange(len(counts)), counts)
+    slots = np.arange(int(counts.sum())) - np.repeat(offsets, counts)
+    return rows, slots
+
+
+def scenes_from_columns(columns: Mapping[str, np.ndarray]) -> SceneBatch:
+    """Padded scenes from ragged log columns.
+
+    Args:
+        columns: ``scene_count`` (N,), ``scene_<f>`` for every VEHICLE_COLUMNS f
+            (sum(scene_count),), every STEP_COLUMNS f (N,), and ``scene_target_speeds_mps`` (N, S).
+
+    Returns:
+        A SceneBatch of N scenes padded to max(scene_count) vehicles.
+    """
+    counts = np.asarray(columns["scene_count"], dtype=np.int64)
+    n_steps, width = len(counts), int(counts.max()) if len(counts) else 0
+    rows, slots = _padded_index(counts)
+    padded: dict[str, np.ndarray] = {}
+    for name in VEHICLE_COLUMNS:
+        dtype = np.int64 if name in ("lane", "target_lane") else np.float64
+        out = np.zeros((n_steps, width), dtype=dtype)
+        out[rows, slots] = columns[f"scene_{name}"]
+        padded[name] = out
+    present = np.zeros((n_steps, width), dtype=bool)
+    present[rows, slots] = True
+    return SceneBatch(
+        **padded,
+        present=present,
+        ego=np.asarray(columns["scene_ego"], dtype=np.int64),
+        target_speeds_mps=np.asarray(columns["scene_target_speeds_mps"], dtype=np.float64),
+        lanes_count=np.asarray(columns["scene_lanes_count"], dtype=np.int64),
+        lane_width_m=np.asarray(columns["scene_lane_width_m"], dtype=np.float64),
+        vehicle_length_m=np.asarray(columns["scene_vehicle_length_m"], dtype=np.float64),
+    )
+
+
+def live_scene_columns(env: Any) -> dict[str, np.ndarray]:
+    """One step's ragged scene columns read off a live highway-env environment.
+
+    Args:
+        env: a (wrapped) highway-env environment after ``reset``.
+
+    Returns:
+        The scene columns of :func:`scenes_from_columns` for N = 1.
+    """
+    base = env.unwrapped
+    ego = base.vehicle
+    vehicles = base.road.vehicles
+    lane_width_m = float(base.road.network.get_lane(ego.lane_index).width_at(0.0))
+    per_vehicle = np.array(
+        [(v.position[0], v.position[1], v.velocity[0], v.speed, v.heading) for v in vehicles],
+        dtype=np.float64,
+    )
+    columns: dict[str, np.ndarray] = {
+        "scene_count": np.array([len(vehicles)], dtype=np.uint32),
+        "scene_lane": np.array([v.lane_index[2] for v in vehicles], dtype=np.int32),
+        "scene_target_lane": np.array([getattr(v, "target_lane_index", v.lane_index)[2]
+                                       for v in vehicles], dtype=np.int32),
+        "scene_ego": np.array([vehicles.index(ego)], dtype=np.uint32),
+        "scene_lanes_count": np.array([base.config["lanes_count"]], dtype=np.uint32),
+        "scene_lane_width_m": np.array([lane_width_m]),
+        "scene_vehicle_length_m": np.array([float(ego.LENGTH)]),
+        "scene_target_speeds_mps": np.asarray(ego.target_speeds, dtype=np.float64)[None],
+    }
+    for index, name in enumerate(("x_m", "y_m", "vx_mps", "speed_mps", "heading_rad")):
+        columns[f"scene_{name}"] = per_vehicle[:, index].copy()
+    return columns

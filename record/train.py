@@ -1,0 +1,223 @@
+"""Train the base policy: Stable-Baselines3 DQN with the paper's hyper-parameters (Table 4).
+
+Training writes into one output directory::
+
+    OUT/model.zip                 final model (SB3 DQN zip)
+    OUT/train_log.csv             one row per finished episode: timestep, return, length, crashed
+    OUT/learning_curve.png        rolling return and crash rate against timesteps
+    OUT/train_config.json         the TrainConfig used
+    OUT/checkpoints/latest.zip    periodic checkpoint (model + optimiser state)
+    OUT/checkpoints/replay_buffer.pkl   replay buffer at that checkpoint (for --resume)
+
+``--resume`` continues from the latest checkpoint: the model, its optimiser, the replay buffer
+and the timestep counter are restored and the CSV is cut back to the checkpoint's timestep. The
+environments restart with fresh episodes, so a resumed run is not bit-identical to an
+uninterrupted one (documented in data/models/README.md).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from scps.errors import ScpsError
+
+from record.envs import resolve_env
+
+#: The paper's Table 4 (the SB3 defaults the authors used for everything else).
+DQN_HYPERPARAMETERS: dict[str, Any] = {
+    "learning_rate": 5e-4,
+    "buffer_size": 15_000,
+    "learning_starts": 200,
+    "batch_size": 32,
+    "gamma": 0.8,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "target_update_interval": 50,
+}
+NET_ARCH = [256, 256]
+LOG_FIELDS = ("timestep", "episode", "return", "length", "crashed")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Options of ``scps train``."""
+
+    out: Path = Path("runs/train")
+    timesteps: int = 100_000
+    seed: int = 0
+    n_envs: int = 1
+    env: str = "in-distribution"
+    checkpoint_every: int = 5_000
+    resume: bool = False
+    torch_threads: int = 1
+
+    def validate(self) -> None:
+        """Raise ScpsError naming the first bad option."""
+        for name in ("timesteps", "n_envs", "checkpoint_every", "torch_threads"):
+            if getattr(self, name) <= 0:
+                raise ScpsError(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)}")
+
+
+def _make_vec_env(config: TrainConfig) -> Any:
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    from record.envs import make_env
+
+    _, env_config = resolve_env(config.env)
+    vec_cls = SubprocVecEnv if config.n_envs > 1 else DummyVecEnv
+    return make_vec_env(
+        lambda: make_env(env_config), n_envs=config.n_envs, seed=config.seed, vec_env_cls=vec_cls
+    )
+
+
+def _new_model(config: TrainConfig, env: Any) -> Any:
+    from stable_baselines3 import DQN
+
+    params = dict(DQN_HYPERPARAMETERS)
+    # one gradient step per collected transition, whatever the number of environments
+    params["gradient_steps"] = DQN_HYPERPARAMETERS["gradient_steps"] * config.n_envs
+    return DQN(
+        "MlpPolicy",
+        env,
+        policy_kwargs={"net_arch": NET_ARCH},
+        seed=config.seed,
+        verbose=0,
+        device="cpu",
+        **params,
+    )
+
+
+def _truncate_log(path: Path, timestep: int) -> int:
+    """Drop log rows written after ``timestep``; return how many episodes remain."""
+    if not path.exists():
+        return 0
+    with path.open(newline="") as handle:
+        rows = [r for r in csv.DictReader(handle) if int(r["timestep"]) <= timestep]
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=LOG_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return len(rows)
+
+
+def _make_callback(config: TrainConfig, episodes_done: int, start_step: int) -> Any:
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    log_path = config.out / "train_log.csv"
+    ckpt_dir = config.out / "checkpoints"
+
+    class TrainingMonitor(BaseCallback):  # type: ignore[misc]
+        """Episode CSV, progress bar and periodic checkpoints, in one hook."""
+
+        def _on_training_start(self) -> None:
+            new_file = not log_path.exists()
+            self._handle = log_path.open("a", newline="")
+            self._writer = csv.DictWriter(self._handle, fieldnames=LOG_FIELDS)
+            if new_file:
+                self._writer.writeheader()
+            self._episodes = episodes_done
+            self._returns = [0.0] * config.n_envs
+            self._lengths = [0] * config.n_envs
+            self._bar = tqdm(total=config.timesteps, initial=start_step, unit="step",
+                             desc="train", dynamic_ncols=True)
+            self._last_ckpt = start_step
+
+        def _on_step(self) -> bool:
+            rewards, dones, infos = self.locals["rewards"], self.locals["dones"], self.locals["infos"]
+            for i in range(len(dones)):
+                self._returns[i] += float(rewards[i])
+                self._lengths[i] += 1
+                if dones[i]:
+                    self._log_episode(i, bool(infos[i].get("crashed", False)))
+            self._bar.update(len(dones))
+            if self.num_timesteps - self._last_ckpt >= config.checkpoint_every:
+                self._checkpoint()
+            return True
+
+        def _log_episode(self, i: int, crashed: bool) -> None:
+            self._episodes += 1
+            self._writer.writerow({"timestep": self.num_timesteps, "episode": self._episodes,
+                                   "return": f"{self._returns[i]:.6f}",
+                                   "length": self._lengths[i], "crashed": int(crashed)})
+            self._handle.flush()
+            self._returns[i], self._lengths[i] = 0.0, 0
+            self._bar.set_postfix(episodes=self._episodes)
+
+        def _checkpoint(self) -> None:
+            ckpt_dir.mkdir(parents=True, exist_ok=True)
+            self.model.save(ckpt_dir / "latest.tmp.zip")
+            self.model.save_replay_buffer(ckpt_dir / "replay_buffer.tmp.pkl")
+            (ckpt_dir / "replay_buffer.tmp.pkl").replace(ckpt_dir / "replay_buffer.pkl")
+            (ckpt_dir / "latest.tmp.zip").replace(ckpt_dir / "latest.zip")
+            self._last_ckpt = self.num_timesteps
+
+        def _on_training_end(self) -> None:
+            self._bar.close()
+            self._handle.close()
+
+    return TrainingMonitor()
+
+
+def plot_learning_curve(log_path: Path, png_path: Path, window: int = 50) -> None:
+    """Plot rolling episode return and crash rate against timesteps into a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    log = pd.read_csv(log_path)
+    fig, (ax_ret, ax_crash) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    roll = log.rolling(window, min_periods=1)
+    ax_ret.plot(log["timestep"], log["return"], alpha=0.2, color="C0", lw=0.5)
+    ax_ret.plot(log["timestep"], roll["return"].mean(), color="C0")
+    ax_ret.set_ylabel("episode return")
+    ax_crash.plot(log["timestep"], roll["crashed"].mean(), color="C3")
+    ax_crash.set_ylabel(f"crash rate ({window}-episode mean)")
+    ax_crash.set_xlabel("timestep")
+    fig.suptitle("DQN training, in-distribution highway")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=120)
+    plt.close(fig)
+
+
+def train(config: TrainConfig) -> Path:
+    """Train (or resume) a DQN and return the path of the final model zip."""
+    import torch
+    from stable_baselines3 import DQN
+
+    config.validate()
+    torch.set_num_threads(config.torch_threads)
+    config.out.mkdir(parents=True, exist_ok=True)
+    (config.out / "train_config.json").write_text(
+        json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()},
+                   indent=2) + "\n")
+    env = _make_vec_env(config)
+    ckpt = config.out / "checkpoints" / "latest.zip"
+    log_path = config.out / "train_log.csv"
+    if config.resume and ckpt.exists():
+        model = DQN.load(ckpt, env=env, device="cpu")
+        model.load_replay_buffer(config.out / "checkpoints" / "replay_buffer.pkl")
+        start = int(model.num_timesteps)
+        episodes = _truncate_log(log_path, start)
+    else:
+        if config.resume:
+            print(f"no checkpoint under {config.out}: starting from scratch")
+        model, start, episodes = _new_model(config, env), 0, 0
+        log_path.unlink(missing_ok=True)
+    remaining = config.timesteps - start
+    if remaining > 0:
+        model.learn(total_timesteps=remaining, reset_num_timesteps=not config.resume or start == 0,
+                    callback=_make_callback(config, episodes, start))
+    final = config.out / "model.zip"
+    model.save(final)
+    env.close()
+    if log_path.exists():
+        plot_learning_curve(log_path, config.out / "learning_curve.png")
+    return final

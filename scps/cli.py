@@ -1,0 +1,60 @@
+"""The ``scps`` console command: a thin dispatcher over one module per subcommand.
+
+Each subcommand module defines ``HELP`` (one line), ``configure(parser)`` and ``run(args) -> int``.
+Modules keep heavy imports (torch, highway-env, mcap, rerun) inside ``run`` so that ``scps --help``
+stays fast and the dispatcher itself imports nothing beyond the standard library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from collections.abc import Sequence
+
+#: subcommand name -> module implementing it
+SUBCOMMANDS: dict[str, str] = {
+    "profiles": "scps.cli_profiles",
+    "train": "record.cli_train",
+    "record": "record.cli_record",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the full argument parser, one sub-parser per subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="scps",
+        description="State-wise Constrained Policy Shaping: steer a trained DQN at run time, "
+        "record every decision to MCAP, analyse and replay the logs.",
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name in SUBCOMMANDS.items():
+        module = importlib.import_module(module_name)
+        sub = subparsers.add_parser(name, help=module.HELP, description=module.HELP)
+        module.configure(sub)
+        sub.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``scps`` command; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print(f"scps {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as err:
+        if os.environ.get("SCPS_DEBUG"):
+            raise
+        print(f"scps {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
