@@ -98,3 +98,18 @@ def live_scene_columns(env: Any) -> dict[str, np.ndarray]:
     for index, name in enumerate(("x_m", "y_m", "vx_mps", "speed_mps", "heading_rad")):
         columns[f"scene_{name}"] = per_vehicle[:, index].copy()
     return columns
+
+
+def recost(columns: Mapping[str, np.ndarray], profile: Any) -> Any:
+    """Constraint and norm costs of every logged step under ``profile``, from the logged scenes.
+
+    Args:
+        columns: log step columns (see :func:`scenes_from_columns`).
+        profile: a :class:`scps.profiles.Profile`.
+
+    Returns:
+        A :class:`scps.costs.CostBreakdown` with (N, 5) arrays.
+    """
+    from scps.costs import evaluate
+
+    return evaluate(scenes_from_columns(columns), profile)

@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, str] = {
     "profiles": "scps.cli_profiles",
     "train": "record.cli_train",
     "record": "record.cli_record",
+    "verify": "record.cli_verify",
 }
 
 

@@ -1,0 +1,81 @@
+"""Offline equals online: recompute a log's costs and shaping from its own contents."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from record.logfile import read_columns, run_config
+from record.scenes import recost, scenes_from_columns
+from scps.costs import front_ttc_s
+from scps.profiles import parse_profile
+from scps.shaping import shape
+
+_EXACT_TOL = 0.0  # costs are 0/1 sums: they must match exactly
+_PROB_TOL = 1e-12
+
+
+@dataclass
+class VerifyReport:
+    """Differences between logged and recomputed values.
+
+    Attributes:
+        path: the log.
+        steps: steps compared.
+        mismatches: field name -> number of steps where the values differ.
+        first: field name -> (episode, step) of the first mismatch.
+    """
+
+    path: Path
+    steps: int = 0
+    mismatches: dict[str, int] = field(default_factory=dict)
+    first: dict[str, tuple[int, int]] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """True when nothing differs."""
+        return not self.mismatches
+
+    def compare(self, name: str, logged: np.ndarray, recomputed: np.ndarray, tol: float,
+                episode: np.ndarray, step: np.ndarray) -> None:
+        """Record the steps where ``logged`` and ``recomputed`` differ by more than ``tol``."""
+        logged, recomputed = np.asarray(logged), np.asarray(recomputed)
+        with np.errstate(invalid="ignore"):  # inf - inf where both are infinite
+            same = (np.abs(logged - recomputed) <= tol) | (logged == recomputed) | (
+                np.isnan(logged) & np.isnan(recomputed))
+        bad = ~same.reshape(len(same), -1).all(axis=1)
+        if bad.any():
+            index = int(np.argmax(bad))
+            self.mismatches[name] = int(bad.sum())
+            self.first[name] = (int(episode[index]), int(step[index]))
+
+
+def verify_log(path: str | Path) -> VerifyReport:
+    """Recompute costs (from the logged scenes and profile) and shaping (from the logged base
+    distribution) for every finished step and compare them with what was logged."""
+    contents, columns = read_columns(path)
+    report = VerifyReport(Path(path), steps=len(columns.get("step", ())))
+    if not report.steps:
+        return report
+    meta = run_config(contents.metadata)
+    profile = parse_profile(contents.metadata["profile_toml"], source=f"{path} (scps.run)")
+    costs = recost(columns, profile)
+    where = (columns["episode"], columns["step"])
+    report.compare("violation", columns["violation"], costs.violation, _EXACT_TOL, *where)
+    report.compare("cost", columns["cost"], costs.cost, _EXACT_TOL, *where)
+    for name, values in {**costs.constraints, **costs.norms}.items():
+        report.compare(name, columns[name], values, _EXACT_TOL, *where)
+    report.compare("ttc_front", columns["ttc_front"], front_ttc_s(scenes_from_columns(columns)),
+                   _EXACT_TOL, *where)
+    out = shape(columns["probs_base"], cost=columns["cost"], violation=columns["violation"],
+                method=meta["method"], delta=float(meta["delta"]), beta=float(meta["beta"]),
+                filter=bool(meta["filter"]))
+    report.compare("probs_filtered", columns["probs_filtered"], out.filtered, _PROB_TOL, *where)
+    report.compare("probs_shaped", columns["probs_shaped"], out.probs, _PROB_TOL, *where)
+    report.compare("branch", columns["branch"], out.branch, _EXACT_TOL, *where)
+    if meta["action_selection"] == "argmax":
+        report.compare("action", columns["action"], np.argmax(out.probs, axis=1), _EXACT_TOL,
+                       *where)
+    return report

@@ -1,0 +1,48 @@
+"""Shared fixtures: a tiny untrained DQN and short environments, so record tests run in seconds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+SHORT_ENV = {"duration": 4, "vehicles_count": 8}
+
+
+@pytest.fixture(scope="session")
+def short_env(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A JSON env file: the in-distribution road with 4 s episodes and 8 vehicles."""
+    path = tmp_path_factory.mktemp("env") / "short.json"
+    path.write_text(json.dumps(SHORT_ENV))
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory, short_env: Path) -> Path:
+    """An untrained SB3 DQN zip (net_arch [16]) for the highway observation/action spaces."""
+    import torch
+    from stable_baselines3 import DQN
+
+    from record.envs import make_env, resolve_env
+
+    torch.manual_seed(0)
+    env = make_env(resolve_env(str(short_env))[1])
+    model = DQN("MlpPolicy", env, policy_kwargs={"net_arch": [16]}, seed=0, device="cpu")
+    path = tmp_path_factory.mktemp("model") / "tiny_dqn.zip"
+    model.save(path)
+    env.close()
+    return path
+
+
+@pytest.fixture(scope="session")
+def recorded_log(tmp_path_factory: pytest.TempPathFactory, tiny_model: Path,
+                 short_env: Path) -> Path:
+    """A 3-episode adaptive log recorded with the tiny model."""
+    from record.config import RunConfig, Task
+    from record.run import record_task
+
+    path = tmp_path_factory.mktemp("logs") / "adaptive.mcap"
+    config = RunConfig(env=str(short_env), model=tiny_model, episodes=3)
+    record_task(Task(config, 0, path))
+    return path
