@@ -4,16 +4,49 @@ from __future__ import annotations
 
 import argparse
 
+from scps.profiles import Profile
+
 HELP = "list shipped behaviour profiles, or validate one with 'scps profiles check FILE'"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Declare ``scps profiles [check FILE]``."""
+    """Declare ``scps profiles [list | check FILE]``."""
     parser.add_argument("action", nargs="?", choices=["list", "check"], default="list",
-                        help="list (default) or check")
+                        help="list (default): shipped profiles and their thresholds; "
+                        "check: validate FILE")
     parser.add_argument("file", nargs="?", help="profile TOML file (with check)")
+
+
+def _row(p: Profile) -> str:
+    return (f"{p.name:<12} {p.speed_limit_mps:>9.1f} {p.following_distance_m:>11.1f} "
+            f"{p.min_ttc_s:>9.1f} {p.collision_ttc_s:>10.1f} {p.lane_preference:>6}  "
+            f"{p.description}")
+
+
+HEADER = (f"{'profile':<12} {'speed m/s':>9} {'follow m':>11} {'min TTC s':>9} "
+          f"{'hard TTC s':>10} {'lanes':>6}  description")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``scps profiles``."""
-    raise NotImplementedError
+    from scps.errors import ScpsError
+    from scps.profiles import load_profile, shipped_profiles
+
+    if args.action == "list":
+        if args.file:
+            raise ScpsError("'scps profiles list' takes no file; use 'scps profiles check FILE'")
+        print(HEADER)
+        for name in shipped_profiles():
+            print(_row(load_profile(name)))
+        return 0
+    if not args.file:
+        raise ScpsError("'scps profiles check' needs a FILE")
+    profile = load_profile(args.file)
+    print(f"{args.file}: valid profile")
+    print(HEADER)
+    print(_row(profile))
+    weights = ", ".join(f"{k}={v:g}" for k, v in profile.norm_weights.items())
+    print(f"norm weights: {weights}")
+    options = [n for n in ("authors_rear_gap", "envelope_constraints") if getattr(profile, n)]
+    print(f"options: {', '.join(options) if options else 'none'}")
+    return 0

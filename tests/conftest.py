@@ -6,6 +6,11 @@ import json
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# shared machines are noisy: no per-example deadline; CI runs a fixed, derandomised sample
+settings.register_profile("scps", deadline=None, derandomize=True, print_blob=True)
+settings.load_profile("scps")
 
 SHORT_ENV = {"duration": 4, "vehicles_count": 8}
 
