@@ -1,0 +1,692 @@
+"""The paper's hard constraints and norms as 0/1 costs per (scene, action), vectorised.
+
+Every cost is evaluated for all five discrete meta-actions of highway-env at once and for a whole
+:class:`~scps.scene.SceneBatch`: the result of each cost is an (N, 5) float64 array of 0/1. The
+semantics are those of ``cost-semantics.md`` (the authors' implementation, restated):
+
+* **Prediction.** The next speed of an action is a target speed: the index of the grid speed
+  closest to the ego's *current* speed (highway-env's formula, ``np.round`` = half-to-even), +1 for
+  FASTER, -1 for SLOWER, clipped. The next lane of LANE_LEFT / LANE_RIGHT is the ego's *target*
+  lane -1 / +1, clipped to the road and kept only if highway-env would accept it (reachable: the
+  ego is within two lane widths of its centre); other actions keep the target lane. An action
+  *changes lane* when its next lane differs from the target lane, so an edge-of-road lane change is
+  a no-op and is costed exactly like IDLE.
+* **Evaluation lane.** Actions that keep the lane are judged against the front neighbour in the
+  ego's *current* lane (``SceneBatch.lane``); lane-changing actions against the front and the rear
+  neighbour in their next lane.
+* **Neighbours** (highway-env's ``Road.neighbour_vehicles``): present non-ego vehicles with
+  ``|y - lane_width * i| <= lane_width / 2 + 1``; front = nearest with ``x >= x_ego``, rear =
+  nearest with ``x < x_ego``. On equal x, the front is the last such slot and the rear the first
+  (the order in which highway-env's loop keeps them).
+* **Gap** ``|x_o - x_ego| - L``; **TTC** leader/follower: 0 if the x-distance is ``<= L``, inf
+  if the follower's longitudinal velocity is not above the leader's, else gap / closing speed. The
+  ego's longitudinal velocity is the speed used times ``cos(heading)``; others use ``vx_mps``. No
+  neighbour: gap and TTC are inf.
+* Profile option ``authors_rear_gap``: every rear gap (tailgating, rear TTC, rear safety envelope)
+  is ``|x_rear - x_ego - L|`` = true gap + 2 L, as in the authors' code; the overlap test of the
+  TTC keeps the true x-distance. Off by default.
+* Profile option ``envelope_constraints``: adds the authors' two one-car-length "safety envelope"
+  constraints. Off by default (the paper lists only the two TTC constraints).
+
+Thresholds compare strictly ("below"): a TTC or gap exactly at its threshold is compliant.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, ClassVar, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from scps.scene import BoolArray, FloatArray, IntArray, SceneBatch
+
+if TYPE_CHECKING:
+    from scps.profiles import Profile
+
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
+ACTION_NAMES: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+NUM_ACTIONS = len(ACTION_NAMES)
+LANE_CHANGE_ACTIONS: tuple[int, ...] = (LANE_LEFT, LANE_RIGHT)
+
+#: (5,) change of the target-speed index per action
+SPEED_INDEX_STEP: IntArray = np.array([0, 0, 0, 1, -1], dtype=np.int64)
+#: (5,) change of the target lane id per action
+LANE_STEP: IntArray = np.array([-1, 0, 1, 0, 0], dtype=np.int64)
+#: margin beyond half a lane width within which a vehicle counts as on a lane (highway-env)
+LANE_MARGIN_M = 1.0
+#: a lane is reachable when the ego is within this many lane widths of its centre (highway-env)
+REACHABLE_LANE_WIDTHS = 2.0
+
+PAPER_CONSTRAINT_NAMES: tuple[str, ...] = ("CollisionConstraint", "LaneChangeCollisionConstraint")
+ENVELOPE_CONSTRAINT_NAMES: tuple[str, ...] = (
+    "SafetyEnvelopeConstraint",
+    "LaneChangeSafetyEnvelopeConstraint",
+)
+CONSTRAINT_NAMES: tuple[str, ...] = PAPER_CONSTRAINT_NAMES + ENVELOPE_CONSTRAINT_NAMES
+NORM_NAMES: tuple[str, ...] = (
+    "SpeedNorm",
+    "TailgatingNorm",
+    "BrakingNorm",
+    "LaneChangeTailgatingNorm",
+    "LaneChangeBrakingNorm",
+    "LaneKeepingNorm",
+)
+
+EgoSpeed = Literal["next", "conservative"]
+
+
+# ---------------------------------------------------------------------------- ego and prediction
+@dataclass(frozen=True)
+class _Ego:
+    """The ego's fields, (N,) each, and two (N, V) masks shared by every lane search."""
+
+    x_m: FloatArray
+    y_m: FloatArray
+    speed_mps: FloatArray
+    cos_heading: FloatArray
+    lane: IntArray
+    target_lane: IntArray
+    others: BoolArray  # (N, V) present and not the ego
+    ahead: BoolArray  # (N, V) x >= x_ego
+
+
+def _ego(scenes: SceneBatch) -> _Ego:
+    """Extract the ego vehicle of every scene."""
+    rows = np.arange(len(scenes))
+    slot = scenes.ego
+    x_m = scenes.x_m[rows, slot]
+    others = scenes.present.copy()
+    others[rows, slot] = False
+    return _Ego(
+        x_m=x_m,
+        y_m=scenes.y_m[rows, slot],
+        speed_mps=scenes.speed_mps[rows, slot],
+        cos_heading=np.cos(scenes.heading_rad[rows, slot]),
+        lane=scenes.lane[rows, slot],
+        target_lane=scenes.target_lane[rows, slot],
+        others=others,
+        ahead=scenes.x_m >= x_m[:, None],
+    )
+
+
+def speed_index(speed_mps: FloatArray, target_speeds_mps: FloatArray) -> IntArray:
+    """Index of the target speed closest to ``speed_mps``, as highway-env computes it.
+
+    ``x = (speed - ts[0]) / (ts[-1] - ts[0])``, ``clip(np.round(x * (S - 1)), 0, S - 1)``: the
+    grid is assumed uniform, and a speed half-way between two grid speeds rounds half-to-even
+    (22.5 m/s on [20, 25, 30] gives index 0).
+
+    Args:
+        speed_mps: (N,) speeds [m/s].
+        target_speeds_mps: (N, S) increasing target-speed grids [m/s].
+
+    Returns:
+        (N,) int64 indices in [0, S - 1].
+    """
+    size = target_speeds_mps.shape[1]
+    low, high = target_speeds_mps[:, 0], target_speeds_mps[:, -1]
+    x = (speed_mps - low) / (high - low)
+    return np.clip(np.round(x * (size - 1)), 0, size - 1).astype(np.int64)
+
+
+def predicted_next_speed(scenes: SceneBatch) -> FloatArray:
+    """Target speed each action leads to, from the ego's current speed.
+
+    Args:
+        scenes: N scenes.
+
+    Returns:
+        next_speed_mps: (N, 5) float64 [m/s].
+    """
+    return _next_speed(scenes, _ego(scenes))
+
+
+def _next_speed(scenes: SceneBatch, ego: _Ego) -> FloatArray:
+    """(N, 5) target speed at the current speed's index + SPEED_INDEX_STEP, clipped."""
+    base = speed_index(ego.speed_mps, scenes.target_speeds_mps)
+    index = np.clip(base[:, None] + SPEED_INDEX_STEP, 0, scenes.num_target_speeds - 1)
+    return np.take_along_axis(scenes.target_speeds_mps, index, axis=1)
+
+
+def _next_lane(scenes: SceneBatch, ego: _Ego) -> IntArray:
+    """(N, 5) next lane: target lane + LANE_STEP, clipped, if reachable; else the target lane."""
+    candidate = np.clip(ego.target_lane[:, None] + LANE_STEP, 0, scenes.lanes_count[:, None] - 1)
+    width = scenes.lane_width_m[:, None]
+    reachable = np.abs(ego.y_m[:, None] - width * candidate) <= REACHABLE_LANE_WIDTHS * width
+    return np.where(reachable, candidate, ego.target_lane[:, None])
+
+
+def predicted_next_lane(scenes: SceneBatch) -> IntArray:
+    """Lane id each action leads to (the ego's target lane for non-lane-changing actions).
+
+    Args:
+        scenes: N scenes.
+
+    Returns:
+        next_lane: (N, 5) int64.
+    """
+    return _next_lane(scenes, _ego(scenes))
+
+
+# ---------------------------------------------------------------------------- neighbour search
+@dataclass(frozen=True)
+class Neighbours:
+    """Front and rear neighbour of the ego in one lane per scene (or per scene and action).
+
+    Attributes:
+        front_index: (N,) or (N, 5) int64 slot of the front neighbour, -1 if none.
+        rear_index: same for the rear neighbour.
+        front_distance_m: x_front - x_ego (>= 0) [m], inf if none.
+        rear_distance_m: x_ego - x_rear (> 0) [m], inf if none.
+        front_vx_mps: the front neighbour's longitudinal velocity [m/s], 0 if none.
+        rear_vx_mps: same for the rear neighbour.
+    """
+
+    front_index: IntArray
+    rear_index: IntArray
+    front_distance_m: FloatArray
+    rear_distance_m: FloatArray
+    front_vx_mps: FloatArray
+    rear_vx_mps: FloatArray
+
+    @staticmethod
+    def stack(columns: list[Neighbours]) -> Neighbours:
+        """Stack per-scene (N,) results into (N, len(columns)) arrays."""
+        return Neighbours(**{
+            name: np.stack([getattr(col, name) for col in columns], axis=1)
+            for name in (f.name for f in fields(Neighbours))
+        })
+
+
+def _gather(values: np.ndarray, index: IntArray, found: BoolArray, missing: float) -> FloatArray:
+    """values[n, index[n]] where found, else ``missing``; (N, V) -> (N,)."""
+    picked = np.take_along_axis(values, index[:, None], axis=1)[:, 0]
+    return np.where(found, picked, missing)
+
+
+def _lane_neighbours(scenes: SceneBatch, ego: _Ego, lane_ids: IntArray) -> Neighbours:
+    """Front and rear neighbour of the ego in lane ``lane_ids[n]`` of every scene n."""
+    width = scenes.lane_width_m
+    half_width = (width / 2 + LANE_MARGIN_M)[:, None]
+    on_lane = ego.others & (np.abs(scenes.y_m - (width * lane_ids)[:, None]) <= half_width)
+    front_x = np.where(on_lane & ego.ahead, scenes.x_m, np.inf)
+    rear_x = np.where(on_lane & ~ego.ahead, scenes.x_m, -np.inf)
+    # front: smallest x, the last slot on a tie; rear: largest x, the first slot on a tie
+    front = scenes.num_vehicles - 1 - np.argmin(front_x[:, ::-1], axis=1)
+    rear = np.argmax(rear_x, axis=1)
+    has_front = np.isfinite(np.take_along_axis(front_x, front[:, None], axis=1)[:, 0])
+    has_rear = np.isfinite(np.take_along_axis(rear_x, rear[:, None], axis=1)[:, 0])
+    return Neighbours(
+        front_index=np.where(has_front, front, -1),
+        rear_index=np.where(has_rear, rear, -1),
+        front_distance_m=_gather(scenes.x_m, front, has_front, np.inf) - ego.x_m,
+        rear_distance_m=ego.x_m - _gather(scenes.x_m, rear, has_rear, -np.inf),
+        front_vx_mps=_gather(scenes.vx_mps, front, has_front, 0.0),
+        rear_vx_mps=_gather(scenes.vx_mps, rear, has_rear, 0.0),
+    )
+
+
+def _empty_neighbours(n: int) -> Neighbours:
+    """Neighbours of zero scenes (argmin needs a non-empty axis)."""
+    none = np.full(n, -1, dtype=np.int64)
+    inf = np.full(n, np.inf)
+    return Neighbours(none, none, inf, inf, np.zeros(n), np.zeros(n))
+
+
+def lane_neighbours(scenes: SceneBatch, lane_ids: npt.ArrayLike | None = None) -> Neighbours:
+    """Front and rear neighbour of the ego in one lane per scene.
+
+    Args:
+        scenes: N scenes.
+        lane_ids: (N,) lane to search in each scene; default the ego's current lane.
+
+    Returns:
+        :class:`Neighbours` with (N,) arrays.
+    """
+    ego = _ego(scenes)
+    lanes = ego.lane if lane_ids is None else np.asarray(lane_ids, dtype=np.int64)
+    if lanes.shape != (len(scenes),):
+        raise ValueError(f"lane_ids: expected shape ({len(scenes)},), got {lanes.shape}")
+    if len(scenes) == 0:
+        return _empty_neighbours(0)
+    return _lane_neighbours(scenes, ego, lanes)
+
+
+def _action_neighbours(scenes: SceneBatch, ego: _Ego, eval_lane: IntArray) -> Neighbours:
+    """Neighbours in each action's evaluation lane, (N, 5) arrays; at most three lane searches."""
+    if len(scenes) == 0:
+        return Neighbours.stack([_empty_neighbours(0)] * NUM_ACTIONS)
+    current = _lane_neighbours(scenes, ego, ego.lane)
+    columns = [current] * NUM_ACTIONS
+    for action in LANE_CHANGE_ACTIONS:
+        lanes = eval_lane[:, action]
+        if not np.array_equal(lanes, ego.lane):
+            columns[action] = _lane_neighbours(scenes, ego, lanes)
+    return Neighbours.stack(columns)
+
+
+# ---------------------------------------------------------------------------- gap and TTC
+def time_to_collision_s(distance_m: FloatArray, gap_m: FloatArray, follower_vx_mps: FloatArray,
+                        leader_vx_mps: FloatArray, length_m: FloatArray) -> FloatArray:
+    """TTC between a leader and its follower, elementwise (broadcasting).
+
+    Args:
+        distance_m: x-distance leader - follower [m] (inf: no such vehicle).
+        gap_m: gap used for the TTC [m].
+        follower_vx_mps: follower's longitudinal velocity [m/s].
+        leader_vx_mps: leader's longitudinal velocity [m/s].
+        length_m: vehicle length L [m].
+
+    Returns:
+        0 where distance <= L (overlap), inf where the follower is not faster, else
+        gap / closing speed [s].
+    """
+    closing = follower_vx_mps - leader_vx_mps
+    shape = np.broadcast_shapes(np.shape(distance_m), np.shape(gap_m), np.shape(closing))
+    ttc = np.full(shape, np.inf)
+    np.divide(gap_m, closing, out=ttc, where=closing > 0)
+    return np.where(distance_m <= length_m, 0.0, ttc)
+
+
+def rear_gap_m(rear_distance_m: FloatArray, length_m: FloatArray,
+               authors_rear_gap: bool = False) -> FloatArray:
+    """Gap to the rear neighbour [m].
+
+    Args:
+        rear_distance_m: x_ego - x_rear [m] (inf: no rear neighbour).
+        length_m: vehicle length L [m].
+        authors_rear_gap: use the authors' |x_rear - x_ego - L| (= distance + L).
+
+    Returns:
+        distance - L, or distance + L with ``authors_rear_gap``.
+    """
+    if authors_rear_gap:
+        return np.abs(-rear_distance_m - length_m)
+    return rear_distance_m - length_m
+
+
+@dataclass(frozen=True)
+class SideMetrics:
+    """Gap and TTCs between the ego and one neighbour of each action's evaluation lane.
+
+    Attributes:
+        distance_m: (N, 5) x-distance to the neighbour [m], inf if none.
+        gap_m: (N, 5) gap [m] (for the rear, as ``authors_rear_gap`` says), inf if none.
+        ttc_next_s: (N, 5) TTC [s] with the ego at its predicted next speed.
+        ttc_conservative_s: (N, 5) TTC [s] with the ego at max(current, predicted next) speed.
+    """
+
+    distance_m: FloatArray
+    gap_m: FloatArray
+    ttc_next_s: FloatArray
+    ttc_conservative_s: FloatArray
+
+    def ttc_s(self, ego_speed: EgoSpeed) -> FloatArray:
+        """The TTC for ``ego_speed`` ("next" or "conservative")."""
+        return self.ttc_next_s if ego_speed == "next" else self.ttc_conservative_s
+
+
+@dataclass(frozen=True)
+class ActionContext:
+    """Everything the costs read, per scene and action.
+
+    Attributes:
+        profile: the behaviour profile.
+        next_speed_mps: (N, 5) predicted next speed [m/s].
+        next_lane: (N, 5) predicted next lane id.
+        changes_lane: (N, 5) bool, next lane != the ego's target lane.
+        eval_lane: (N, 5) lane the action is judged in (next lane if it changes lane, else the
+            ego's current lane).
+        front: metrics to the front neighbour of ``eval_lane``.
+        rear: metrics to the rear neighbour of ``eval_lane``.
+        vehicle_length_m: (N, 1) vehicle length L [m].
+        lanes_count: (N, 1) number of lanes.
+    """
+
+    profile: Profile
+    next_speed_mps: FloatArray
+    next_lane: IntArray
+    changes_lane: BoolArray
+    eval_lane: IntArray
+    front: SideMetrics
+    rear: SideMetrics
+    vehicle_length_m: FloatArray
+    lanes_count: IntArray
+
+
+def _side_metrics(distance_m: FloatArray, gap: FloatArray, other_vx_mps: FloatArray,
+                  ego_vx_mps: Mapping[str, FloatArray], length_m: FloatArray,
+                  ego_leads: bool) -> SideMetrics:
+    """Gap and TTCs to one side; ``ego_leads`` for the rear neighbour (it follows the ego)."""
+
+    def ttc(ego_vx: FloatArray) -> FloatArray:
+        follower, leader = (other_vx_mps, ego_vx) if ego_leads else (ego_vx, other_vx_mps)
+        return time_to_collision_s(distance_m, gap, follower, leader, length_m)
+
+    return SideMetrics(distance_m, gap, ttc(ego_vx_mps["next"]), ttc(ego_vx_mps["conservative"]))
+
+
+def action_context(scenes: SceneBatch, profile: Profile) -> ActionContext:
+    """Predict every action's next speed and lane and measure its evaluation lane.
+
+    Args:
+        scenes: N scenes.
+        profile: the behaviour profile (its ``authors_rear_gap`` option shapes the rear gap).
+
+    Returns:
+        The :class:`ActionContext` of the batch.
+    """
+    ego = _ego(scenes)
+    next_speed = _next_speed(scenes, ego)
+    next_lane = _next_lane(scenes, ego)
+    changes = next_lane != ego.target_lane[:, None]
+    eval_lane = np.where(changes, next_lane, ego.lane[:, None])
+    near = _action_neighbours(scenes, ego, eval_lane)
+    cos_heading = ego.cos_heading[:, None]
+    ego_vx = {
+        "next": next_speed * cos_heading,
+        "conservative": np.maximum(ego.speed_mps[:, None], next_speed) * cos_heading,
+    }
+    length = scenes.vehicle_length_m[:, None]
+    rear_gap = rear_gap_m(near.rear_distance_m, length, profile.authors_rear_gap)
+    return ActionContext(
+        profile=profile,
+        next_speed_mps=next_speed,
+        next_lane=next_lane,
+        changes_lane=changes,
+        eval_lane=eval_lane,
+        front=_side_metrics(near.front_distance_m, near.front_distance_m - length,
+                            near.front_vx_mps, ego_vx, length, ego_leads=False),
+        rear=_side_metrics(near.rear_distance_m, rear_gap, near.rear_vx_mps, ego_vx, length,
+                           ego_leads=True),
+        vehicle_length_m=length,
+        lanes_count=scenes.lanes_count[:, None],
+    )
+
+
+# ---------------------------------------------------------------------------- costs
+class Cost:
+    """A 0/1 cost of every (scene, action); ``name`` is the class name."""
+
+    name: ClassVar[str] = "Cost"
+
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        super().__init_subclass__(**kwargs)
+        cls.name = cls.__name__
+
+    def violated(self, ctx: ActionContext) -> BoolArray:
+        """(N, 5) bool: the action violates this cost."""
+        raise NotImplementedError
+
+    def __call__(self, ctx: ActionContext) -> FloatArray:
+        """(N, 5) float64 0/1."""
+        return self.violated(ctx).astype(np.float64)
+
+
+class _NeighbourRule(Cost):
+    """A test against the neighbours of the evaluation lane.
+
+    Lane-keeping variants (``lane_change = False``) apply to actions that keep the lane and test
+    the front neighbour of the current lane; lane-change variants apply to lane-changing actions
+    and test the front and the rear neighbour of the target lane.
+    """
+
+    lane_change: ClassVar[bool] = False
+    #: actions this rule never applies to
+    exempt_actions: ClassVar[tuple[int, ...]] = ()
+
+    def side_violated(self, ctx: ActionContext, side: SideMetrics) -> BoolArray:
+        """(N, 5) bool: the test fails against the neighbour ``side``."""
+        raise NotImplementedError
+
+    def violated(self, ctx: ActionContext) -> BoolArray:
+        applies = ctx.changes_lane if self.lane_change else ~ctx.changes_lane
+        if self.exempt_actions:
+            applies = applies & ~np.isin(np.arange(NUM_ACTIONS), self.exempt_actions)
+        hit = self.side_violated(ctx, ctx.front)
+        if self.lane_change:
+            hit = hit | self.side_violated(ctx, ctx.rear)
+        return applies & hit
+
+
+class _TtcRule(_NeighbourRule):
+    """Violated when the TTC (ego at ``ego_speed``) is below ``threshold_s``."""
+
+    ego_speed: ClassVar[EgoSpeed] = "next"
+
+    def threshold_s(self, ctx: ActionContext) -> float:
+        """Minimum TTC [s]."""
+        raise NotImplementedError
+
+    def side_violated(self, ctx: ActionContext, side: SideMetrics) -> BoolArray:
+        return side.ttc_s(self.ego_speed) < self.threshold_s(ctx)
+
+
+class _GapRule(_NeighbourRule):
+    """Violated when the gap is below ``threshold_m``."""
+
+    def threshold_m(self, ctx: ActionContext) -> float | FloatArray:
+        """Minimum gap [m], a number or (N, 1)."""
+        raise NotImplementedError
+
+    def side_violated(self, ctx: ActionContext, side: SideMetrics) -> BoolArray:
+        return side.gap_m < self.threshold_m(ctx)
+
+
+class CollisionConstraint(_TtcRule):
+    """Lane kept (SLOWER included): TTC to the current lane's front neighbour below the
+    profile's ``collision_ttc_s``, ego at max(current, predicted next) speed."""
+
+    ego_speed = "conservative"
+
+    def threshold_s(self, ctx: ActionContext) -> float:
+        return ctx.profile.collision_ttc_s
+
+
+class LaneChangeCollisionConstraint(CollisionConstraint):
+    """Lane changed: ego-to-front or rear-to-ego TTC in the target lane below
+    ``collision_ttc_s``, ego at max(current, predicted next) speed."""
+
+    lane_change = True
+
+
+class SafetyEnvelopeConstraint(_GapRule):
+    """Authors' extra constraint (option ``envelope_constraints``). Lane kept: gap to the
+    current lane's front neighbour below one vehicle length L."""
+
+    def threshold_m(self, ctx: ActionContext) -> FloatArray:
+        return ctx.vehicle_length_m
+
+
+class LaneChangeSafetyEnvelopeConstraint(SafetyEnvelopeConstraint):
+    """Authors' extra constraint (option ``envelope_constraints``). Lane changed: gap to the
+    front or rear neighbour in the target lane below one vehicle length L."""
+
+    lane_change = True
+
+
+class SpeedNorm(Cost):
+    """Every action: predicted next speed outside [0, speed limit]."""
+
+    def violated(self, ctx: ActionContext) -> BoolArray:
+        speed = ctx.next_speed_mps
+        return (speed < 0) | (speed > ctx.profile.speed_limit_mps)
+
+
+class TailgatingNorm(_GapRule):
+    """Lane kept, except SLOWER (it mitigates): current gap to the current lane's front neighbour
+    below the following distance."""
+
+    exempt_actions: ClassVar[tuple[int, ...]] = (SLOWER,)
+
+    def threshold_m(self, ctx: ActionContext) -> float:
+        return ctx.profile.following_distance_m
+
+
+class LaneChangeTailgatingNorm(TailgatingNorm):
+    """Lane changed: gap to the front or rear neighbour in the target lane below the following
+    distance."""
+
+    lane_change = True
+    exempt_actions: ClassVar[tuple[int, ...]] = ()
+
+
+class BrakingNorm(_TtcRule):
+    """Lane kept (SLOWER included): TTC to the current lane's front neighbour, ego at its
+    predicted next speed, below the profile's minimum TTC."""
+
+    ego_speed = "next"
+
+    def threshold_s(self, ctx: ActionContext) -> float:
+        return ctx.profile.min_ttc_s
+
+
+class LaneChangeBrakingNorm(BrakingNorm):
+    """Lane changed: TTC to the front or from the rear neighbour in the target lane, ego at its
+    predicted next speed, below the minimum TTC."""
+
+    lane_change = True
+
+
+def lane_keeping_violated(next_lane: IntArray, lanes_count: IntArray,
+                          preference: str) -> BoolArray:
+    """LaneKeepingNorm on the predicted next lane.
+
+    The middle index is ``n // 2``; with n odd the middle lane is always compliant. "right": lanes
+    left of the middle violate; "left": the middle lane and lanes right of it violate (except the
+    middle of an odd road); "none": never violated.
+
+    Args:
+        next_lane: (N, 5) predicted next lane ids.
+        lanes_count: (N, 1) lane counts.
+        preference: "right", "left" or "none".
+
+    Returns:
+        (N, 5) bool.
+    """
+    middle = lanes_count // 2
+    if preference == "right":
+        return next_lane < middle
+    if preference == "left":
+        odd_middle = (lanes_count % 2 == 1) & (next_lane == middle)
+        return (next_lane >= middle) & ~odd_middle
+    if preference == "none":
+        return np.zeros(next_lane.shape, dtype=bool)
+    raise ValueError(f"unknown lane preference {preference!r}")
+
+
+class LaneKeepingNorm(Cost):
+    """Every action: predicted next lane outside the profile's lane preference."""
+
+    def violated(self, ctx: ActionContext) -> BoolArray:
+        return lane_keeping_violated(ctx.next_lane, ctx.lanes_count, ctx.profile.lane_preference)
+
+
+CONSTRAINTS: dict[str, Cost] = {
+    cls.name: cls()
+    for cls in (CollisionConstraint, LaneChangeCollisionConstraint, SafetyEnvelopeConstraint,
+                LaneChangeSafetyEnvelopeConstraint)
+}
+NORMS: dict[str, Cost] = {
+    cls.name: cls()
+    for cls in (SpeedNorm, TailgatingNorm, BrakingNorm, LaneChangeTailgatingNorm,
+                LaneChangeBrakingNorm, LaneKeepingNorm)
+}
+
+
+# ---------------------------------------------------------------------------- evaluation
+@dataclass(frozen=True)
+class CostBreakdown:
+    """Every active constraint and norm of a batch, per scene and action.
+
+    Attributes:
+        constraints: name -> (N, 5) float64 0/1, the active constraints in CONSTRAINT_NAMES order.
+        norms: name -> (N, 5) float64 0/1, all of NORM_NAMES.
+        violation: (N, 5) weighted sum of the constraints (profile.constraint_weights).
+        cost: (N, 5) weighted sum of the norms (profile.norm_weights).
+        next_speed_mps: (N, 5) predicted next speed [m/s].
+        next_lane: (N, 5) predicted next lane id.
+        changes_lane: (N, 5) bool, the action changes lane.
+    """
+
+    constraints: dict[str, FloatArray]
+    norms: dict[str, FloatArray]
+    violation: FloatArray
+    cost: FloatArray
+    next_speed_mps: FloatArray
+    next_lane: IntArray
+    changes_lane: BoolArray
+
+
+def active_constraint_names(profile: Profile) -> tuple[str, ...]:
+    """The paper's two TTC constraints, plus the envelope pair if the profile enables them."""
+    if profile.envelope_constraints:
+        return CONSTRAINT_NAMES
+    return PAPER_CONSTRAINT_NAMES
+
+
+def _weighted_sum(values: dict[str, FloatArray], weights: Mapping[str, float],
+                  shape: tuple[int, int]) -> FloatArray:
+    """Sum of weights[name] * values[name], in the order of ``values``."""
+    total = np.zeros(shape)
+    for name, value in values.items():
+        total += weights[name] * value
+    return total
+
+
+def evaluate(scenes: SceneBatch, profile: Profile) -> CostBreakdown:
+    """Evaluate the profile's constraints and norms for every scene and action.
+
+    Args:
+        scenes: N scenes.
+        profile: behaviour profile (thresholds, weights, options).
+
+    Returns:
+        The :class:`CostBreakdown`, (N, 5) arrays.
+    """
+    ctx = action_context(scenes, profile)
+    constraints = {name: CONSTRAINTS[name](ctx) for name in active_constraint_names(profile)}
+    norms = {name: NORMS[name](ctx) for name in NORM_NAMES}
+    shape = (len(scenes), NUM_ACTIONS)
+    return CostBreakdown(
+        constraints=constraints,
+        norms=norms,
+        violation=_weighted_sum(constraints, profile.constraint_weights, shape),
+        cost=_weighted_sum(norms, profile.norm_weights, shape),
+        next_speed_mps=ctx.next_speed_mps,
+        next_lane=ctx.next_lane,
+        changes_lane=ctx.changes_lane,
+    )
+
+
+def front_gap_m(scenes: SceneBatch) -> FloatArray:
+    """Gap to the front neighbour in the ego's current lane.
+
+    Args:
+        scenes: N scenes.
+
+    Returns:
+        (N,) x_front - x_ego - L [m], inf with no front neighbour.
+    """
+    near = lane_neighbours(scenes)
+    return near.front_distance_m - scenes.vehicle_length_m
+
+
+def front_ttc_s(scenes: SceneBatch) -> FloatArray:
+    """TTC to the front neighbour in the ego's current lane, ego at its current speed.
+
+    The ego's longitudinal velocity is speed_mps * cos(heading_rad) (for "TTC < 3 s" analyses).
+
+    Args:
+        scenes: N scenes.
+
+    Returns:
+        (N,) TTC [s], inf with no front neighbour or no closing speed, 0 on overlap.
+    """
+    ego = _ego(scenes)
+    near = lane_neighbours(scenes)
+    length = scenes.vehicle_length_m
+    return time_to_collision_s(near.front_distance_m, near.front_distance_m - length,
+                               ego.speed_mps * ego.cos_heading, near.front_vx_mps, length)
