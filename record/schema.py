@@ -12,6 +12,8 @@ from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
+from scps.costs import CONSTRAINT_NAMES, NORM_NAMES
+
 SCHEMA_VERSION = 1
 PACKAGE = "scps.log.v1"
 STEP_TOPIC = "/scps/step"
@@ -19,20 +21,8 @@ EPISODE_TOPIC = "/scps/episode"
 RUN_METADATA = "scps.run"
 
 #: per-action constraint and norm cost fields of a Step, named as the classes of scps.costs
-CONSTRAINT_FIELDS = (
-    "CollisionConstraint",
-    "LaneChangeCollisionConstraint",
-    "SafetyEnvelopeConstraint",
-    "LaneChangeSafetyEnvelopeConstraint",
-)
-NORM_FIELDS = (
-    "SpeedNorm",
-    "TailgatingNorm",
-    "BrakingNorm",
-    "LaneChangeTailgatingNorm",
-    "LaneChangeBrakingNorm",
-    "LaneKeepingNorm",
-)
+CONSTRAINT_FIELDS: tuple[str, ...] = CONSTRAINT_NAMES
+NORM_FIELDS: tuple[str, ...] = NORM_NAMES
 BRANCH_NAMES = ("UNSUPERVISED", "FILTERED", "UNIFORM_COST", "PROJECTION", "SOLVED", "FIXED", "NAIVE")
 
 _F = descriptor_pb2.FieldDescriptorProto

@@ -23,9 +23,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from scps.errors import ScpsError
-
 from record.envs import resolve_env
+from scps.errors import ScpsError
 
 #: The paper's Table 4 (the SB3 defaults the authors used for everything else).
 DQN_HYPERPARAMETERS: dict[str, Any] = {
@@ -112,7 +111,7 @@ def _make_callback(config: TrainConfig, episodes_done: int, start_step: int) -> 
     log_path = config.out / "train_log.csv"
     ckpt_dir = config.out / "checkpoints"
 
-    class TrainingMonitor(BaseCallback):  # type: ignore[misc]
+    class TrainingMonitor(BaseCallback):
         """Episode CSV, progress bar and periodic checkpoints, in one hook."""
 
         def _on_training_start(self) -> None:
@@ -152,7 +151,7 @@ def _make_callback(config: TrainConfig, episodes_done: int, start_step: int) -> 
         def _checkpoint(self) -> None:
             ckpt_dir.mkdir(parents=True, exist_ok=True)
             self.model.save(ckpt_dir / "latest.tmp.zip")
-            self.model.save_replay_buffer(ckpt_dir / "replay_buffer.tmp.pkl")
+            self.model.save_replay_buffer(ckpt_dir / "replay_buffer.tmp.pkl")  # type: ignore[attr-defined]
             (ckpt_dir / "replay_buffer.tmp.pkl").replace(ckpt_dir / "replay_buffer.pkl")
             (ckpt_dir / "latest.tmp.zip").replace(ckpt_dir / "latest.zip")
             self._last_ckpt = self.num_timesteps

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from record.logfile import read_columns, run_config
 from record.scenes import recost, scenes_from_columns
@@ -38,7 +39,7 @@ class VerifyReport:
         """True when nothing differs."""
         return not self.mismatches
 
-    def compare(self, name: str, logged: np.ndarray, recomputed: np.ndarray, tol: float,
+    def compare(self, name: str, logged: np.ndarray, recomputed: npt.ArrayLike, tol: float,
                 episode: np.ndarray, step: np.ndarray) -> None:
         """Record the steps where ``logged`` and ``recomputed`` differ by more than ``tol``."""
         logged, recomputed = np.asarray(logged), np.asarray(recomputed)

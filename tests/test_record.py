@@ -275,3 +275,32 @@ def test_paper_grid() -> None:
     assert sweep == [0.01, 0.0316, 0.1, 0.3162, 1.0, 3.162, 10.0]
     assert sum(not c.filter for c in grid) == 8
     assert sum(c.env == "zero-shot" and c.filter for c in grid) == 6
+
+
+def test_rerun_mcap_loader_decodes_the_fields(recorded_log: Path) -> None:
+    """The file opens unchanged in Rerun's MCAP loader with the step fields decoded."""
+    import rerun.chunk as rc
+
+    store = rc.McapReader(str(recorded_log)).stream().collect()
+    table = store.reader("message_log_time", contents=schema.STEP_TOPIC).to_arrow_table()
+    column = f"{schema.STEP_TOPIC}:{schema.PACKAGE}.Step:message"
+    _, columns = read_columns(recorded_log)
+    assert table.num_rows == len(columns["step"])
+    decoded = table.column(column).type.value_type
+    names = {decoded.field(i).name for i in range(decoded.num_fields)}
+    assert set(REQUIRED_STEP_FIELDS) <= names
+    first = table.column(column)[0].as_py()[0]
+    assert first["probs_shaped"] == columns["probs_shaped"][0].tolist()
+
+
+def test_plain_mcap_protobuf_decoder(recorded_log: Path) -> None:
+    """Any protobuf-aware MCAP reader decodes the file from its embedded schema alone."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    _, columns = read_columns(recorded_log)
+    with recorded_log.open("rb") as handle:
+        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        actions = [m.action for _, _, _, m in reader.iter_decoded_messages(
+            topics=[schema.STEP_TOPIC])]
+    assert actions == columns["action"].tolist()
