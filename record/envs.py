@@ -14,6 +14,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from scps.errors import ScpsError, read_user_file
+
 ENV_ID = "highway-fast-v0"
 
 IN_DISTRIBUTION: dict[str, Any] = {
@@ -33,7 +35,7 @@ ZERO_SHOT: dict[str, Any] = {**IN_DISTRIBUTION, "lanes_count": 6, "vehicles_coun
 NAMED_ENVS: dict[str, dict[str, Any]] = {"in-distribution": IN_DISTRIBUTION, "zero-shot": ZERO_SHOT}
 
 
-class EnvSpecError(ValueError):
+class EnvSpecError(ScpsError):
     """An environment name or override file that cannot be used."""
 
 
@@ -57,12 +59,7 @@ def resolve_env(spec: str) -> tuple[str, dict[str, Any]]:
         raise EnvSpecError(
             f"unknown environment {spec!r}: use one of {sorted(NAMED_ENVS)} or a .json file"
         )
-    try:
-        overrides = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise EnvSpecError(f"environment file {spec!r} does not exist") from None
-    except json.JSONDecodeError as err:
-        raise EnvSpecError(f"environment file {spec!r} is not valid JSON: {err}") from None
+    overrides = read_user_file(path, "environment file", json.loads, "JSON")
     if not isinstance(overrides, dict):
         raise EnvSpecError(f"environment file {spec!r} must hold a JSON object of overrides")
     return path.stem, {**copy.deepcopy(IN_DISTRIBUTION), **overrides}

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from record.config import RunConfig
-from scps.errors import ScpsError
+from scps.errors import ScpsError, read_user_file
 
 PAPER_SWEEP_DELTAS = (0.01, 0.0316, 0.1, 0.3162, 1.0, 3.162, 10.0)
 SHAPING_METHODS = ("naive", "adaptive", "fixed", "projection")
@@ -77,12 +77,7 @@ def _coerce(source: str, key: str, value: Any) -> Any:
 
 def load_grid(path: Path, base: RunConfig) -> list[RunConfig]:
     """Read a grid file (module docstring) on top of ``base``."""
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ScpsError(f"grid file {str(path)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ScpsError(f"grid file {str(path)!r} is not valid TOML: {err}") from None
+    data = read_user_file(path, "grid file", tomllib.loads, "TOML")
     unknown = set(data) - {"defaults", "run"}
     if unknown:
         raise ScpsError(f"grid file {str(path)!r}: unknown table(s) {sorted(unknown)}")

@@ -1,0 +1,82 @@
+"""Configuration inputs of recording: environments, grid files, configuration validation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from record.config import RunConfig, task_path
+from record.envs import IN_DISTRIBUTION, ZERO_SHOT, resolve_env
+from record.grid import load_grid
+from scps.errors import ScpsError
+
+
+def test_named_environments_match_the_paper() -> None:
+    name, config = resolve_env("in-distribution")
+    assert name == "in-distribution"
+    assert (config["lanes_count"], config["vehicles_count"], config["duration"]) == (4, 20, 30)
+    assert (config["simulation_frequency"], config["policy_frequency"]) == (15, 1)
+    assert config["right_lane_reward"] == 0.0 and config["high_speed_reward"] == 0.4
+    assert (ZERO_SHOT["lanes_count"], ZERO_SHOT["vehicles_count"]) == (6, 50)
+    config["lanes_count"] = 99
+    assert IN_DISTRIBUTION["lanes_count"] == 4, "resolve_env must return a copy"
+
+
+def test_env_file_overrides(tmp_path: Path) -> None:
+    path = tmp_path / "wide.json"
+    path.write_text('{"lanes_count": 5}')
+    name, config = resolve_env(str(path))
+    assert name == "wide" and config["lanes_count"] == 5 and config["vehicles_count"] == 20
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("{bad", "not valid JSON"), ("[1, 2]", "JSON object")])
+def test_bad_env_files(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "e.json"
+    path.write_text(text)
+    with pytest.raises(ScpsError, match=message):
+        resolve_env(str(path))
+    with pytest.raises(ScpsError, match="unknown environment"):
+        resolve_env("moon")
+    with pytest.raises(ScpsError, match="does not exist"):
+        resolve_env(str(tmp_path / "missing.json"))
+
+
+def test_grid_file(tmp_path: Path) -> None:
+    path = tmp_path / "grid.toml"
+    path.write_text('[defaults]\nprofile = "efficient"\n\n[[run]]\nmethod = "adaptive"\n'
+                    'delta = 0.3\n\n[[run]]\nmethod = "fixed"\nfilter = false\n')
+    grid = load_grid(path, RunConfig(episodes=7))
+    assert [(c.method, c.profile, c.delta, c.filter, c.episodes) for c in grid] == [
+        ("adaptive", "efficient", 0.3, True, 7), ("fixed", "efficient", 0.1, False, 7)]
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ('[[run]]\nmethd = "fixed"\n', "unknown key 'methd'"),
+    ('[[run]]\ndelta = "big"\n', "delta must be a number"),
+    ('[[run]]\nfilter = 1\n', "filter must be true or false"),
+    ('[defaults]\nmethod = "fixed"\n', "no \\[\\[run\\]\\] entries"),
+    ('[extra]\n[[run]]\n', "unknown table"),
+])
+def test_bad_grid_files(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "grid.toml"
+    path.write_text(text)
+    with pytest.raises(ScpsError, match=message):
+        load_grid(path, RunConfig())
+
+
+def test_slugs_and_layout(tmp_path: Path) -> None:
+    config = RunConfig(method="fixed", beta=0.5, filter=False, profile="efficient")
+    assert config.slug() == "in-distribution__fixed-nofilter__efficient__beta0.5"
+    assert RunConfig().slug() == "in-distribution__adaptive__cautious__delta0.1"
+    assert task_path(tmp_path, config, 3) == tmp_path / config.slug() / "exp3.mcap"
+
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"method": "magic"}, "unknown method"), ({"delta": -1.0}, "--delta"),
+    ({"beta": 0.0}, "--beta"), ({"temperature": float("inf")}, "--temperature"),
+    ({"episodes": 1001}, "--episodes")])
+def test_config_validation(changes: dict[str, object], message: str) -> None:
+    with pytest.raises(ScpsError, match=message):
+        RunConfig().with_(**changes).validate()
