@@ -24,6 +24,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
                         help=f"steps between checkpoints ({d.checkpoint_every})")
     parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    parser.add_argument("--learning-starts", type=int, default=d.learning_starts,
+                        help=f"steps before the first update ({d.learning_starts}, the paper's)")
     parser.add_argument("--torch-threads", type=int, default=d.torch_threads,
                         help=f"torch CPU threads ({d.torch_threads})")
 
@@ -36,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
 
     config = TrainConfig(out=args.out, timesteps=args.timesteps, seed=args.seed,
                          n_envs=args.n_envs, env=args.env, checkpoint_every=args.checkpoint_every,
-                         resume=args.resume, torch_threads=args.torch_threads)
+                         resume=args.resume, torch_threads=args.torch_threads,
+                         learning_starts=args.learning_starts)
     start = time.perf_counter()
     model_path = train(config)
     print(f"model written to {model_path} ({time.perf_counter() - start:.0f} s)")

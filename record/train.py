@@ -53,6 +53,7 @@ class TrainConfig:
     checkpoint_every: int = 5_000
     resume: bool = False
     torch_threads: int = 1
+    learning_starts: int = DQN_HYPERPARAMETERS["learning_starts"]
 
     def validate(self) -> None:
         """Raise ScpsError naming the first bad option."""
@@ -77,7 +78,7 @@ def _make_vec_env(config: TrainConfig) -> Any:
 def _new_model(config: TrainConfig, env: Any) -> Any:
     from stable_baselines3 import DQN
 
-    params = dict(DQN_HYPERPARAMETERS)
+    params = {**DQN_HYPERPARAMETERS, "learning_starts": config.learning_starts}
     # one gradient step per collected transition, whatever the number of environments
     params["gradient_steps"] = DQN_HYPERPARAMETERS["gradient_steps"] * config.n_envs
     return DQN(
