@@ -1,0 +1,52 @@
+"""The ``scps`` command: help for every subcommand, profiles listing and checking."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from scps.cli import SUBCOMMANDS
+
+
+def scps(*args: str) -> subprocess.CompletedProcess[str]:
+    """Run ``scps ARGS`` in a subprocess."""
+    return subprocess.run([sys.executable, "-m", "scps.cli", *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_help_lists_every_subcommand() -> None:
+    result = scps("--help")
+    assert result.returncode == 0
+    for name in SUBCOMMANDS:
+        assert name in result.stdout
+    assert {"profiles", "train", "record", "verify"} <= set(SUBCOMMANDS)
+
+
+@pytest.mark.parametrize("name", sorted(SUBCOMMANDS))
+def test_each_subcommand_has_help(name: str) -> None:
+    result = scps(name, "--help")
+    assert result.returncode == 0 and f"usage: scps {name}" in result.stdout
+
+
+def test_profiles_lists_the_shipped_thresholds() -> None:
+    result = scps("profiles")
+    assert result.returncode == 0
+    lines = {line.split()[0]: line.split() for line in result.stdout.splitlines()[1:]}
+    assert lines["cautious"][1:6] == ["25.0", "15.0", "3.0", "1.0", "right"]
+    assert lines["efficient"][1:6] == ["30.0", "10.0", "2.0", "1.0", "left"]
+
+
+def test_profiles_check(tmp_path: Path) -> None:
+    good = scps("profiles", "check", "data/profiles/cautious.toml")
+    assert good.returncode == 0 and "valid profile" in good.stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[norms]\nspeed_limit_mps = 25.0\nfollowing_distance_m = 15.0\n'
+                   'min_ttc_s = 3.0\nlane_preference = "up"\n')
+    result = scps("profiles", "check", str(bad))
+    assert result.returncode == 2
+    assert str(bad) in result.stderr and "lane_preference" in result.stderr and "up" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert scps("profiles", "check").returncode == 2
