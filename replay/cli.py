@@ -1,0 +1,213 @@
+"""``scps replay``: re-shape a log's decisions offline, summarise what would change, show it in Rerun.
+
+Examples::
+
+    scps replay runs/record/.../exp0.mcap                       # reproduces the log: 0 changed
+    scps replay LOG --delta 1 --episodes 0,3,5-9 --json out.json
+    scps replay LOG --profile efficient --save replay.rrd       # recomputed costs, Rerun file
+    scps replay LOG --sweep 0.01,0.1,1,10                       # the offline Fig. 3
+    scps replay LOG --connect 127.0.0.1:9876                    # stream to a running viewer
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from scps.errors import ScpsError
+
+HELP = "re-shape a log's decisions offline (other delta, method, profile), summarise, view in Rerun"
+
+_EPILOG = """\
+Every setting defaults to the log's own, so a bare replay reproduces the logged distributions.
+With another --profile every constraint and norm is recomputed from the logged scenes; with
+another --temperature the base distribution is the softmax of the logged Q-values.
+
+--episodes SEL: episode numbers and inclusive ranges, comma-separated, e.g. 0,3,5-9 (default
+all); every selected episode must be in the log.
+
+The summary compares, per episode and overall, the re-shaped arg-max with the logged action
+(changed), the expected norm cost per step sum_a p(a) cost(a) under the logged final and the
+re-shaped distribution (both with the replay profile's costs), the NaN-aware mean KL and beta,
+and how often each branch of Algorithm 1 was taken.
+
+Rerun (--save/--spawn/--connect): timeline 'step' is the global index of a step among the
+selected steps; 'sim_time' lays the selected episodes end to end. See replay/viewer.py for
+the entities and the layout.
+"""
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Declare the options of ``scps replay``."""
+    parser.epilog = _EPILOG
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    add = parser.add_argument
+    add("log", type=Path, metavar="LOG", help="an SCPS MCAP log (scps record)")
+    add("--method", help="shaping method: unsupervised | filter | naive | adaptive | fixed | "
+        "projection (the log's)")
+    add("--delta", metavar="D", help="KL budget of adaptive, > 0 (the log's)")
+    add("--beta", metavar="B", help="temperature of fixed, > 0 (the log's)")
+    add("--profile", metavar="P", help="profile name or TOML path (the log's); another profile "
+        "recomputes every cost from the logged scenes")
+    add("--filter", action=argparse.BooleanOptionalAction, default=None,
+        help="permissible-action filter on/off (the log's)")
+    add("--temperature", metavar="T", help="softmax temperature of the base policy, > 0 "
+        "(the log's; another value re-derives probs_base from the logged q_values)")
+    add("--episodes", metavar="SEL", help="episodes to replay, e.g. 0,3,5-9 (all)")
+    out = parser.add_mutually_exclusive_group()
+    out.add_argument("--spawn", action="store_true", help="open a Rerun viewer")
+    out.add_argument("--connect", metavar="ADDR", help="stream to a running Rerun viewer "
+                     "(rerun+http://HOST:PORT/proxy or HOST:PORT)")
+    out.add_argument("--save", type=Path, metavar="OUT.rrd", help="write a Rerun recording")
+    add("--json", type=Path, metavar="FILE", help="also write the summary as JSON")
+    add("--sweep", metavar="D1,D2,...", help="KL budgets to compare (adaptive), e.g. "
+        "0.01,0.1,1,10: one overall row per budget, no recording")
+
+
+def _float(option: str, text: str) -> float:
+    """``text`` as a float, or ScpsError naming ``--option`` (range checks are the library's)."""
+    try:
+        return float(text)
+    except ValueError:
+        raise ScpsError(f"--{option} must be a number, got {text!r}") from None
+
+
+def _number(option: str, text: str | None) -> float | None:
+    """The float value of ``--option``, None if it was not given."""
+    return None if text is None else _float(option, text)
+
+
+def _budgets(text: str) -> list[float]:
+    """The KL budgets of ``--sweep`` (comma-separated numbers)."""
+    return [_float("sweep", item) for item in text.split(",") if item.strip()]
+
+
+def _sink(args: argparse.Namespace) -> Any:
+    """The Rerun sink asked for, or None."""
+    from replay.viewer import Sink, grpc_url
+
+    if args.save is not None:
+        return Sink("save", str(args.save))
+    if args.spawn:
+        return Sink("spawn")
+    if args.connect is not None:
+        return Sink("connect", grpc_url(args.connect))
+    return None
+
+
+def _check_outputs(args: argparse.Namespace, sink: Any) -> None:
+    """Fail before any work on an output that cannot be written."""
+    from replay.files import check_writable
+
+    if args.sweep is not None and sink is not None:
+        raise ScpsError("--sweep prints a table of budgets; it does not make a recording "
+                        "(drop --save/--spawn/--connect)")
+    if args.sweep is not None and args.delta is not None:
+        raise ScpsError("--sweep replaces --delta; give one of them")
+    for path in (args.json, args.save):
+        if path is not None:
+            check_writable(path)
+
+
+@dataclass(frozen=True)
+class _Inputs:
+    """A validated replay request: the log, its settings, the replay settings, the steps."""
+
+    log: Path
+    metadata: dict[str, str]
+    logged: Any
+    settings: Any
+    columns: dict[str, Any]
+
+
+def _load(args: argparse.Namespace) -> _Inputs:
+    """Read the log, resolve the settings and select the episodes."""
+    from record.logfile import read_columns
+    from replay import reshape, selection
+
+    episodes = selection.parse_episodes(args.episodes)
+    contents, columns = read_columns(args.log)
+    logged = reshape.logged_settings(contents.metadata)
+    settings = reshape.override_settings(
+        logged, method=args.method, delta=_number("delta", args.delta),
+        beta=_number("beta", args.beta), filter=args.filter, profile=args.profile,
+        temperature=_number("temperature", args.temperature))
+    if contents.incomplete_steps:
+        print(f"note: {contents.incomplete_steps} step(s) of an unfinished episode at the end of "
+              "the log are ignored", file=sys.stderr)
+    chosen = selection.select_episodes(columns, episodes)
+    return _Inputs(args.log, contents.metadata, logged, settings, chosen)
+
+
+def _document(inputs: _Inputs, recomputed: bool, rows: dict[str, Any]) -> dict[str, Any]:
+    """The JSON document of a replay or a sweep."""
+    from replay.selection import format_episodes
+
+    return {"log": str(inputs.log), "settings": inputs.settings.to_dict(),
+            "logged_settings": inputs.logged.to_dict(),
+            "costs": "recomputed" if recomputed else "logged",
+            "note": _cost_note(inputs, recomputed),
+            "episodes": format_episodes(inputs.columns["episode"].tolist()), **rows}
+
+
+def _cost_note(inputs: _Inputs, recomputed: bool) -> str:
+    """The footnote saying which costs the expected costs use."""
+    source = "recomputed from the logged scenes" if recomputed else "as logged"
+    return (f"E[cost]: mean over steps of sum_a p(a) cost(a) under the logged final ('log') and "
+            f"the re-shaped ('new') distribution, both with the costs of profile "
+            f"{inputs.settings.profile.name!r} ({source}).")
+
+
+def _run_sweep(inputs: _Inputs, deltas: list[float]) -> dict[str, Any]:
+    """Print the sweep table; return its JSON document."""
+    from replay import reshape, summary
+
+    base, costs = reshape.prepare(inputs.columns, inputs.logged, inputs.settings)
+    results = reshape.sweep(base, costs, inputs.settings, deltas)
+    rows = summary.sweep_rows(inputs.columns, costs.cost, deltas, results)
+    print(summary.format_table(rows, label_header="delta"))
+    print(_cost_note(inputs, costs.recomputed))
+    return _document(inputs, costs.recomputed, {
+        "sweep": [{"delta": d, **row.to_dict()} for d, row in zip(deltas, rows, strict=True)]})
+
+
+def _run_replay(inputs: _Inputs, sink: Any) -> dict[str, Any]:
+    """Print the summary table, send the recording if asked; return the JSON document."""
+    from replay import reshape, summary
+
+    result = reshape.replay(inputs.columns, inputs.logged, inputs.settings)
+    report = summary.summarize(inputs.columns, result.costs.cost, result.result)
+    print(summary.format_table([*report.episodes, report.overall]))
+    print(_cost_note(inputs, result.costs.recomputed))
+    if sink is not None:
+        _record(sink, result, inputs)
+    return _document(inputs, result.costs.recomputed, {
+        "overall": report.overall.to_dict(), "per_episode": [r.to_dict() for r in report.episodes]})
+
+
+def _record(sink: Any, result: Any, inputs: _Inputs) -> None:
+    """Send the replay to Rerun."""
+    from replay import viewer
+
+    with viewer.open_sink(sink, viewer.blueprint_for(result)) as rec:
+        viewer.log_replay(rec, result, inputs.metadata, inputs.log)
+    if sink.kind == "save":
+        print(f"wrote {sink.target}")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``scps replay``."""
+    from replay.files import write_text
+    from replay.summary import to_json
+
+    sink = _sink(args)
+    _check_outputs(args, sink)
+    deltas = _budgets(args.sweep) if args.sweep is not None else None
+    inputs = _load(args)
+    document = _run_replay(inputs, sink) if deltas is None else _run_sweep(inputs, deltas)
+    if args.json is not None:
+        write_text(args.json, to_json(document))
+    return 0

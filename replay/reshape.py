@@ -1,0 +1,244 @@
+"""Re-shaping logged decisions offline: pure, batched, no simulation.
+
+The inputs are a log's own columns: the base distribution ``probs_base`` (or, at another softmax
+temperature, the logged ``q_values``), and the constraint and norm costs. With the log's profile
+the logged costs are used as they are (``scps verify`` checks they recompute identically); with
+another profile every constraint and norm is recomputed from the logged scenes
+(:func:`record.scenes.recost`). All selected steps are then shaped in one batched
+:func:`scps.shaping.shape` call.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from record.logfile import run_config
+from record.rollout import softmax
+from record.scenes import recost
+from scps.costs import CONSTRAINT_NAMES, NORM_NAMES
+from scps.errors import ScpsError
+from scps.profiles import Profile, load_profile, parse_profile
+from scps.shaping import METHODS, ShapeResult, shape
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ReplaySettings:
+    """Everything that determines a re-shaping.
+
+    Attributes:
+        method: one of :data:`scps.shaping.METHODS`.
+        delta: KL budget (nats, > 0) of ``adaptive``.
+        beta: temperature (> 0) of ``fixed``.
+        filter: apply the permissible-action filter.
+        profile: behaviour profile whose constraints and norms give the costs.
+        temperature: softmax temperature turning Q-values into the base distribution.
+    """
+
+    method: str
+    delta: float
+    beta: float
+    filter: bool
+    profile: Profile
+    temperature: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly form (the profile by name)."""
+        return {"method": self.method, "delta": self.delta, "beta": self.beta,
+                "filter": self.filter, "profile": self.profile.name,
+                "temperature": self.temperature}
+
+
+@dataclass(frozen=True)
+class StepCosts:
+    """Per-step, per-action costs under one profile.
+
+    Attributes:
+        violation: (N, 5) weighted hard-constraint violation.
+        cost: (N, 5) weighted norm cost phi.
+        constraints: name -> (N, 5) 0/1 for each active constraint.
+        norms: name -> (N, 5) 0/1 for each norm.
+        recomputed: True if recomputed from the scenes, False if read from the log.
+    """
+
+    violation: FloatArray
+    cost: FloatArray
+    constraints: dict[str, FloatArray]
+    norms: dict[str, FloatArray]
+    recomputed: bool
+
+
+def logged_settings(metadata: Mapping[str, str]) -> ReplaySettings:
+    """The settings a log was recorded with (its ``scps.run`` metadata).
+
+    Raises:
+        ScpsError: the metadata lacks a key or holds an invalid profile.
+    """
+    config = run_config(metadata)
+    try:
+        profile = parse_profile(metadata["profile_toml"], source="log metadata 'profile_toml'")
+        return ReplaySettings(method=str(config["method"]), delta=float(config["delta"]),
+                              beta=float(config["beta"]), filter=bool(config["filter"]),
+                              profile=profile, temperature=float(config["temperature"]))
+    except KeyError as err:
+        raise ScpsError(f"the log's metadata lacks {err.args[0]!r}") from None
+
+
+def _positive(name: str, value: float) -> float:
+    """``value`` if it is a finite number > 0, else raise ScpsError naming ``--name``."""
+    if not (math.isfinite(value) and value > 0.0):
+        raise ScpsError(f"--{name} must be a finite number > 0, got {value:g}")
+    return value
+
+
+def override_settings(logged: ReplaySettings, *, method: str | None = None,
+                      delta: float | None = None, beta: float | None = None,
+                      filter: bool | None = None, profile: str | None = None,
+                      temperature: float | None = None) -> ReplaySettings:
+    """The logged settings with the given ones replaced (None keeps the logged value).
+
+    Args:
+        logged: the log's own settings.
+        method: shaping method.
+        delta: KL budget, > 0.
+        beta: fixed temperature, > 0.
+        filter: permissible-action filter on or off.
+        profile: shipped profile name or TOML path.
+        temperature: softmax temperature, > 0.
+
+    Raises:
+        ScpsError: unknown method, a value <= 0 or not finite, an unknown or invalid profile.
+    """
+    if method is not None and method not in METHODS:
+        raise ScpsError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    return ReplaySettings(
+        method=logged.method if method is None else method,
+        delta=logged.delta if delta is None else _positive("delta", delta),
+        beta=logged.beta if beta is None else _positive("beta", beta),
+        filter=logged.filter if filter is None else filter,
+        profile=logged.profile if profile is None else load_profile(profile),
+        temperature=logged.temperature if temperature is None
+        else _positive("temperature", temperature),
+    )
+
+
+def logged_costs(columns: Mapping[str, np.ndarray]) -> StepCosts:
+    """The costs stored in the log (valid for the profile it was recorded with).
+
+    Args:
+        columns: log step columns of N steps; a constraint the profile did not enable is
+            logged as an (N, 0) column and left out.
+    """
+    constraints = {name: columns[name] for name in CONSTRAINT_NAMES if columns[name].shape[1]}
+    norms = {name: columns[name] for name in NORM_NAMES}
+    return StepCosts(columns["violation"], columns["cost"], constraints, norms, recomputed=False)
+
+
+def recomputed_costs(columns: Mapping[str, np.ndarray], profile: Profile) -> StepCosts:
+    """Every constraint and norm recomputed from the logged scenes under ``profile``.
+
+    Args:
+        columns: log step columns of N steps (with the ragged ``scene_*`` columns).
+        profile: the profile to evaluate.
+    """
+    breakdown = recost(columns, profile)
+    return StepCosts(breakdown.violation, breakdown.cost, breakdown.constraints,
+                     breakdown.norms, recomputed=True)
+
+
+def step_costs(columns: Mapping[str, np.ndarray], logged: ReplaySettings,
+               settings: ReplaySettings) -> StepCosts:
+    """Logged costs if the profile is the log's own, else costs recomputed from the scenes."""
+    if settings.profile == logged.profile:
+        return logged_costs(columns)
+    return recomputed_costs(columns, settings.profile)
+
+
+def base_distribution(columns: Mapping[str, np.ndarray], logged: ReplaySettings,
+                      settings: ReplaySettings) -> FloatArray:
+    """(N, 5) base distribution: ``probs_base`` as logged, or the softmax of the logged
+    ``q_values`` when the temperature differs from the log's."""
+    if settings.temperature == logged.temperature:
+        return np.asarray(columns["probs_base"], dtype=np.float64)
+    return softmax(columns["q_values"], settings.temperature)
+
+
+def prepare(columns: Mapping[str, np.ndarray], logged: ReplaySettings,
+            settings: ReplaySettings) -> tuple[FloatArray, StepCosts]:
+    """The (N, 5) base distributions and the costs that re-shaping N steps needs."""
+    return base_distribution(columns, logged, settings), step_costs(columns, logged, settings)
+
+
+def reshape(base: FloatArray, costs: StepCosts, settings: ReplaySettings,
+            delta: float | None = None) -> ShapeResult:
+    """Shape every step in one batched call.
+
+    Args:
+        base: (N, 5) base distributions.
+        costs: the steps' costs.
+        settings: method, budget, temperature and filter.
+        delta: KL budget overriding ``settings.delta`` (for sweeps).
+
+    Returns:
+        The :class:`scps.shaping.ShapeResult`, (N, 5) / (N,) arrays.
+    """
+    return shape(base, cost=costs.cost, violation=costs.violation, method=settings.method,
+                 delta=settings.delta if delta is None else delta, beta=settings.beta,
+                 filter=settings.filter)
+
+
+def sweep(base: FloatArray, costs: StepCosts, settings: ReplaySettings,
+          deltas: Sequence[float]) -> list[ShapeResult]:
+    """:func:`reshape` once per KL budget.
+
+    Raises:
+        ScpsError: the method is not ``adaptive`` (the only one that uses the budget), no
+            budget is given, or a budget is not a finite number > 0.
+    """
+    if settings.method != "adaptive":
+        raise ScpsError(f"--sweep varies the KL budget, which only method 'adaptive' uses "
+                        f"(the replay method is {settings.method!r}; add --method adaptive)")
+    if not deltas:
+        raise ScpsError("--sweep needs at least one KL budget")
+    return [reshape(base, costs, settings, _positive("sweep", d)) for d in deltas]
+
+
+@dataclass(frozen=True)
+class Replay:
+    """One re-shaping of the selected steps of a log.
+
+    Attributes:
+        columns: log step columns of the N selected steps.
+        logged: the settings the log was recorded with.
+        settings: the replay's settings.
+        costs: costs under ``settings.profile``.
+        base: (N, 5) base distributions.
+        result: the re-shaped decisions.
+    """
+
+    columns: dict[str, np.ndarray]
+    logged: ReplaySettings
+    settings: ReplaySettings
+    costs: StepCosts
+    base: FloatArray
+    result: ShapeResult
+
+
+def replay(columns: Mapping[str, np.ndarray], logged: ReplaySettings,
+           settings: ReplaySettings) -> Replay:
+    """Re-cost (if the profile changed) and re-shape the given steps.
+
+    Args:
+        columns: log step columns of N steps.
+        logged: the log's settings (:func:`logged_settings`).
+        settings: the replay's settings (:func:`override_settings`).
+    """
+    base, costs = prepare(columns, logged, settings)
+    return Replay(dict(columns), logged, settings, costs, base, reshape(base, costs, settings))
