@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, str] = {
     "train": "record.cli_train",
     "record": "record.cli_record",
     "verify": "record.cli_verify",
+    "replay": "replay.cli",
 }
 
 
