@@ -1,0 +1,101 @@
+"""Throughput of the batched shaping against the plain per-state brentq reference.
+
+Usage: ``python benchmarks/bench_shape.py [--n N] [--reference-n M] [--repeats R] [--seed S]``
+(from the repository root, with the package importable).
+
+Inputs are random but realistic: softmax of random Q-values (per-state spread), binary-ish norm
+costs (a count of 6 boolean norms, 0..6), ~10 % violating actions and a few states where every
+action violates. Prints states/s of the batched adaptive path and of the per-state reference
+(``tests/shaping_reference.py``, on the first M of the same states), each the best of R runs,
+their ratio, and the batched throughput of every method. No assertions: numbers only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from scps.shaping import METHODS, Branch, ShapeResult, shape
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from shaping_reference import reference_shape  # noqa: E402
+
+FloatArray = NDArray[np.float64]
+N_ACTIONS = 5
+N_NORMS = 6
+
+
+def realistic_inputs(n_states: int, seed: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """probs, cost, violation, each (n_states, 5)."""
+    rng = np.random.default_rng(seed)
+    spread = rng.uniform(0.3, 3.0, size=(n_states, 1))
+    q_values = rng.normal(0.0, 1.0, size=(n_states, N_ACTIONS)) * spread
+    probs = np.exp(q_values - q_values.max(axis=1, keepdims=True))
+    probs /= probs.sum(axis=1, keepdims=True)
+    norm_rate = rng.uniform(0.05, 0.5, size=(n_states, 1))
+    cost = rng.binomial(N_NORMS, norm_rate, size=(n_states, N_ACTIONS)).astype(np.float64)
+    violation = (rng.random((n_states, N_ACTIONS)) < 0.1).astype(np.float64)
+    violation[rng.random(n_states) < 0.02] += 1.0  # nothing permissible
+    return probs, cost, violation
+
+
+def best_time(run: Callable[[], object], repeats: int) -> float:
+    """Smallest wall time of ``repeats`` calls, in seconds."""
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def branch_mix(branch: NDArray[np.int8]) -> str:
+    """Share of each branch, e.g. 'SOLVED 91.2 %, ...'."""
+    counts = np.bincount(branch, minlength=len(Branch))
+    return ", ".join(
+        f"{b.name} {100 * counts[b] / branch.size:.1f} %" for b in Branch if counts[b]
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the benchmark and print the numbers."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=1_000_000, help="states for the batched path")
+    parser.add_argument("--reference-n", type=int, default=3000, help="states for the reference")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each timing (best kept)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    probs, cost, violation = realistic_inputs(args.n, args.seed)
+
+    def run(method: str) -> ShapeResult:
+        return shape(probs, cost=cost, violation=violation, method=method)
+
+    print(f"adaptive branch mix (delta 0.1): {branch_mix(np.asarray(run('adaptive').branch))}")
+    batched = best_time(lambda: run("adaptive"), args.repeats)
+    batched_rate = args.n / batched
+    m = args.reference_n
+    reference = best_time(
+        lambda: reference_shape(probs[:m], cost[:m], violation[:m], "adaptive"), args.repeats
+    )
+    reference_rate = m / reference
+    print(f"batched adaptive : {batched_rate:12,.0f} states/s  (N={args.n:,}, best of "
+          f"{args.repeats})")
+    print(f"brentq reference : {reference_rate:12,.0f} states/s  (N={m:,}, best of "
+          f"{args.repeats})")
+    print(f"RATIO            : {batched_rate / reference_rate:12,.0f} x")
+    print("batched throughput per method:")
+    for method in METHODS:
+        seconds = best_time(functools.partial(run, method), args.repeats)
+        print(f"  {method:<12} {args.n / seconds:12,.0f} states/s")
+
+
+if __name__ == "__main__":
+    main()
