@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, str] = {
     "record": "record.cli_record",
     "verify": "record.cli_verify",
     "replay": "replay.cli",
+    "analyze": "analyze.cli",
 }
 
 

@@ -1,0 +1,135 @@
+"""``scps analyze``: metrics, the paper's tables and figures, and a JSON report from SCPS logs."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+HELP = "analyse SCPS logs: per-configuration metrics, the paper's tables and figures, JSON"
+TABLE_FORMATS = {"markdown": "md", "csv": "csv", "latex": "tex"}
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Declare the options of ``scps analyze``."""
+    add = parser.add_argument
+    add("paths", nargs="*", type=Path, metavar="PATH",
+        help="log files (*.mcap, *.mcap.partial) or directories searched recursively")
+    add("--json", type=Path, metavar="FILE", help="write the JSON report here")
+    add("--tables", type=Path, metavar="DIR",
+        help="write Tables 2, 3, 5 (Markdown, CSV, LaTeX) and metrics.csv here")
+    add("--figures", type=Path, metavar="DIR",
+        help="write Fig. 2, Fig. 3 and the per-norm cost breakdown (PNG, PDF) here")
+    add("--profile", metavar="P",
+        help="also report every run's cost metrics re-costed under this profile "
+             "(name or TOML path)")
+    add("--paper", action="store_true",
+        help="put the paper's published values next to ours (tables and JSON)")
+    add("--skip-bad", action="store_true",
+        help="skip unreadable files with a warning instead of failing")
+    add("--env-in", default="in-distribution", metavar="NAME",
+        help="environment name of the in-distribution runs (Tables 2, 5; Figs)")
+    add("--env-zero", default="zero-shot", metavar="NAME",
+        help="environment name of the zero-shot runs (Tables 3, 5)")
+    add("--resamples", type=int, default=2000, metavar="N", help="bootstrap resamples (2000)")
+    add("--seed", type=int, default=0, help="bootstrap seed (0)")
+
+
+def _warn(message: str) -> None:
+    print(f"scps analyze: warning: {message}", file=sys.stderr)
+
+
+def _write_tables(analysis: Any, paper: Any, args: argparse.Namespace) -> list[Path]:
+    from analyze import tables
+
+    built = [tables.table2(analysis, paper, env=args.env_in),
+             tables.table3(analysis, paper, env=args.env_zero),
+             tables.table5(analysis, paper, envs=(
+                 ("In-Distribution", args.env_in, tables.IN_DISTRIBUTION),
+                 ("Complex Zero-Shot", args.env_zero, tables.ZERO_SHOT)))]
+    directory: Path = args.tables
+    directory.mkdir(parents=True, exist_ok=True)
+    written = []
+    for table in built:
+        for fmt, suffix in TABLE_FORMATS.items():
+            path = directory / f"{table.name}.{suffix}"
+            path.write_text(tables.render(table, fmt), encoding="utf-8")
+            written.append(path)
+    metrics = directory / "metrics.csv"
+    analysis.summary.to_csv(metrics)
+    return [*written, metrics]
+
+
+def _write_figures(analysis: Any, args: argparse.Namespace) -> tuple[list[Path], list[str]]:
+    from analyze import figures
+
+    written: list[Path] = []
+    skipped: list[str] = []
+    series = figures.action_rate_inputs(analysis, env=args.env_in)
+    if series:
+        fig, _ = figures.plot_action_rates(analysis.action_rates, series)
+        written += figures.save(fig, args.figures, "fig2_action_rates")
+    else:
+        skipped.append("fig2_action_rates (no unsupervised or adaptive delta=0.1 runs)")
+    sweep, projection, converged = figures.kl_sweep_inputs(analysis, env=args.env_in)
+    if sweep:
+        fig, _ = figures.plot_kl_sweep(analysis.summary, sweep, projection=projection,
+                                       converged=converged)
+        written += figures.save(fig, args.figures, "fig3_kl_sweep")
+    else:
+        skipped.append("fig3_kl_sweep (no adaptive cautious runs)")
+    configs = figures.breakdown_inputs(analysis)
+    if configs:
+        fig, _ = figures.plot_cost_breakdown(analysis, configs)
+        written += figures.save(fig, args.figures, "cost_breakdown")
+    return written, skipped
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``scps analyze``."""
+    import json
+
+    from analyze.logread import find_logs
+    from scps.errors import ScpsError
+    from scps.profiles import load_profile, shipped_profiles
+
+    if args.resamples < 100:
+        raise ScpsError(f"--resamples must be >= 100, got {args.resamples}")
+    logs = find_logs(args.paths)  # bad paths and options fail before the heavy imports
+    override = load_profile(args.profile) if args.profile else None
+    shipped = {name: load_profile(name) for name in shipped_profiles()}
+    if override is not None and shipped.get(override.name, override) != override:
+        raise ScpsError(f"--profile {args.profile}: its name {override.name!r} is a shipped "
+                        "profile's with other values; give it another name")
+
+    from analyze import tables
+    from analyze.analysis import Settings, analyse
+    from analyze.load import RecostPlan, load
+    from analyze.paper import load_paper
+    from analyze.report import to_json_dict
+
+    plan = RecostPlan(every_run=override, stand_ins=tuple(shipped.values()))
+    dataset = load(logs, skip_bad=args.skip_bad, recost=plan, warn=_warn)
+    analysis = analyse(dataset, Settings(n_resamples=args.resamples, seed=args.seed),
+                       recost_profile=override.name if override else None)
+    paper = load_paper() if args.paper else None
+    print(tables.to_text(tables.overview(analysis)), end="")
+    for note in analysis.notes:
+        print(f"note: {note}")
+    if args.tables:
+        paths = _write_tables(analysis, paper, args)
+        print(f"{len(paths)} table file(s) written under {args.tables}")
+    if args.figures:
+        paths, skipped = _write_figures(analysis, args)
+        print(f"{len(paths)} figure file(s) written under {args.figures}")
+        for name in skipped:
+            print(f"note: figure {name} not drawn")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        report = to_json_dict(analysis, paper, paper_envs={
+            args.env_in: tables.IN_DISTRIBUTION, args.env_zero: tables.ZERO_SHOT})
+        args.json.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n",
+                             encoding="utf-8")
+        print(f"JSON report written to {args.json}")
+    return 0

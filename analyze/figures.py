@@ -1,0 +1,227 @@
+"""The paper's figures with matplotlib (object API, Agg canvas: no display, no global state).
+
+* :func:`plot_action_rates` (Fig. 2): action-selection rates in steps with ``ttc_front`` < 3 s,
+  one bar per (series, action) with SEM error bars across experiments;
+* :func:`plot_kl_sweep` (Fig. 3): collision and cost rate against the KL budget (log x axis),
+  mean with a ±SEM band, the projection's level for reference, and a shaded region where the
+  adaptive method has *converged to the projection*. Rule (:func:`converged_deltas`): a budget
+  counts as converged when, averaged over experiments, at least 99 % of the steps that reached
+  the KL test ended in the PROJECTION branch (``projection_share`` >= 0.99; steps whose cost was
+  uniform, where every method returns the filtered policy, do not count);
+* :func:`plot_cost_breakdown`: the cost rate of each configuration stacked by norm (weight x
+  violations per hour, so the stack sums to the cost rate).
+
+Each ``plot_*`` function returns ``(fig, axes)``; :func:`save` writes PNG and PDF. The
+``*_inputs`` helpers pick the paper's configurations from an :class:`Analysis`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from analyze.analysis import Analysis
+from analyze.paper import METHOD_ORDER, PAPER_DELTA, method_label
+from analyze.stats import sem
+from scps.costs import ACTION_NAMES, NORM_NAMES
+
+CONVERGED_SHARE = 0.99
+_ACTION_LABELS = ("Lane Left", "Idle", "Lane Right", "Faster", "Slower")
+
+
+def _figure(ncols: int = 1, width: float = 6.4, height: float = 4.0) -> tuple[Figure, Any]:
+    fig = Figure(figsize=(width, height), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(1, ncols, squeeze=True)
+
+
+# ----------------------------------------------------------------------------- Fig. 2
+def plot_action_rates(rates: pd.DataFrame, series: Mapping[str, str], *,
+                      ttc_below_s: float = 3.0) -> tuple[Figure, Axes]:
+    """Grouped bars of action-selection rates with SEM error bars.
+
+    Args:
+        rates: per (config, experiment) rates, one column per ACTION_NAMES
+            (:func:`analyze.metrics.action_rates`).
+        series: legend label -> configuration id, in drawing order.
+        ttc_below_s: the conditioning threshold, for the title.
+
+    Returns:
+        (fig, ax): 5 x len(series) bars, one error-bar container per series.
+    """
+    fig, ax = _figure()
+    x = np.arange(len(ACTION_NAMES))
+    width = 0.8 / max(len(series), 1)
+    for i, (label, config) in enumerate(series.items()):
+        values = rates.xs(config, level="config")[list(ACTION_NAMES)]
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, values.mean().to_numpy(dtype=float),
+               width, yerr=sem(values.to_numpy(dtype=float).T), capsize=3, label=label)
+    ax.set_xticks(x, _ACTION_LABELS)
+    ax.set_ylabel("Action selection rate")
+    ax.set_ylim(0, 1)
+    ax.set_title(f"Action selection for TTC < {ttc_below_s:g} s (error bars: 1 SEM)")
+    ax.legend(loc="upper left")
+    return fig, ax
+
+
+def action_rate_inputs(analysis: Analysis, *, env: str = "in-distribution",
+                       profiles: Sequence[str] = ("cautious", "efficient"),
+                       delta: float = PAPER_DELTA) -> dict[str, str]:
+    """Fig. 2's series: unsupervised, then adaptive (``delta``) under each profile present."""
+    series: dict[str, str] = {}
+    unsupervised = analysis.find(method="unsupervised", env=env, variant="",
+                                 recosted_from=None)
+    if unsupervised is not None:
+        series["Unsupervised"] = unsupervised
+    for profile in profiles:
+        config = analysis.find(method="adaptive", env=env, profile=profile, filter=True,
+                               delta=delta, variant="")
+        if config is not None:
+            series[f"{method_label('adaptive', delta)}, {profile}"] = config
+    return series
+
+
+# ----------------------------------------------------------------------------- Fig. 3
+def converged_deltas(shares: Mapping[float, float], threshold: float = CONVERGED_SHARE
+                     ) -> list[float]:
+    """Budgets whose mean PROJECTION share is at least ``threshold`` (module docstring)."""
+    return sorted(d for d, share in shares.items() if not math.isnan(share) and share >= threshold)
+
+
+def plot_kl_sweep(summary: pd.DataFrame, sweep: Mapping[float, str], *,
+                  projection: str | None = None, converged: Sequence[float] = ()
+                  ) -> tuple[Figure, np.ndarray]:
+    """Collision and cost rate against the KL budget.
+
+    Args:
+        summary: the analysis summary (indexed by (config, metric)).
+        sweep: KL budget delta -> adaptive configuration id.
+        projection: the projection configuration, drawn as a dashed level with its SEM band.
+        converged: budgets where adaptive has converged to the projection (shaded from
+            halfway, on the log axis, between the smallest one and the budget below it, to the
+            end of the axis).
+
+    Returns:
+        (fig, axes): two axes (collision rate, cost rate in 10^2/hr), each with one
+        fill_between band per curve.
+    """
+    fig, axes = _figure(ncols=2, width=10.0)
+    deltas = np.array(sorted(sweep))
+    panels = (("collision_rate_per_hour", "Collision rate (hr⁻¹)", 1.0),
+              ("cost_rate_per_hour", "Cost rate (10² · hr⁻¹)", 0.01))
+    for ax, (metric, label, scale) in zip(axes, panels, strict=True):
+        mean, spread = _curve(summary, [sweep[d] for d in deltas], metric, scale)
+        ax.plot(deltas, mean, marker="o", label="Adaptive")
+        ax.fill_between(deltas, mean - spread, mean + spread, alpha=0.25)
+        if projection is not None and len(deltas):
+            level, band = _curve(summary, [projection], metric, scale)
+            ax.axhline(level[0], color="k", linestyle="--", linewidth=1, label="Projection")
+            ax.fill_between(deltas, level[0] - band[0], level[0] + band[0], color="k",
+                            alpha=0.08)
+        left, right = deltas.min() / 1.5, deltas.max() * 1.5
+        if len(converged):
+            ax.axvspan(_span_start(deltas, min(converged)), right, color="tab:green",
+                       alpha=0.15, label="Converged to projection")
+        ax.set_xscale("log")
+        ax.set_xlim(left, right)
+        ax.set_xticks(deltas, [f"{d:g}" for d in deltas])  # plain labels: no mathtext
+        ax.minorticks_off()
+        ax.set_xlabel("KL budget δ")
+        ax.set_ylabel(label)
+        ax.legend(loc="upper right", fontsize=8)
+    fig.suptitle("Effect of the KL budget on adaptive-β SCPS (bands: ±1 SEM)")
+    return fig, axes
+
+
+def _span_start(deltas: np.ndarray, first: float) -> float:
+    """Where the shading starts: midway (log scale) between ``first`` and the budget below."""
+    below = deltas[deltas < first]
+    return float(np.sqrt(below.max() * first)) if below.size else first / 1.5
+
+
+def _curve(summary: pd.DataFrame, configs: Sequence[str], metric: str, scale: float
+           ) -> tuple[np.ndarray, np.ndarray]:
+    stats = summary.reindex([(c, metric) for c in configs])
+    return (stats["mean"].to_numpy(dtype=float) * scale,
+            np.nan_to_num(stats["sem"].to_numpy(dtype=float) * scale))
+
+
+def kl_sweep_inputs(analysis: Analysis, *, env: str = "in-distribution",
+                    profile: str = "cautious") -> tuple[dict[float, str], str | None, list[float]]:
+    """Fig. 3's inputs: (delta -> adaptive config, projection config, converged deltas)."""
+    configs = analysis.configs
+    chosen = configs[(configs["method"] == "adaptive") & (configs["env"] == env)
+                     & (configs["profile"] == profile) & configs["filter"].astype(bool)
+                     & (configs["variant"] == "")]
+    sweep = {float(row["delta"]): str(config) for config, row in chosen.iterrows()}
+    shares = {d: analysis.stat(c, "projection_share") for d, c in sweep.items()}
+    projection = analysis.find(method="projection", env=env, profile=profile, filter=True,
+                               variant="")
+    return sweep, projection, converged_deltas(shares)
+
+
+# ----------------------------------------------------------------------------- cost breakdown
+def plot_cost_breakdown(analysis: Analysis, configs: Sequence[str]) -> tuple[Figure, Axes]:
+    """Stacked bars: each configuration's cost rate split by norm (weight x violations / hr).
+
+    Args:
+        analysis: the analysis (summary means and the profiles' norm weights).
+        configs: configuration ids, one bar each, in order.
+
+    Returns:
+        (fig, ax): one bar container per norm, len(configs) bars each.
+    """
+    fig, ax = _figure(width=max(6.4, 0.55 * len(configs) + 2.5), height=4.8)
+    x = np.arange(len(configs))
+    bottom = np.zeros(len(configs))
+    for norm in NORM_NAMES:
+        weights = analysis.configs.loc[list(configs), f"weight_{norm}"].to_numpy(dtype=float)
+        rates = np.array([analysis.stat(c, f"violations_per_hour_{norm}") for c in configs])
+        height = np.nan_to_num(weights * rates) / 100.0
+        ax.bar(x, height, 0.7, bottom=bottom, label=norm)
+        bottom += height
+    ax.set_xticks(x, [short_label(analysis, c) for c in configs], rotation=60, ha="right",
+                  fontsize=8)
+    ax.set_ylabel("Cost rate (10² · hr⁻¹)")
+    ax.set_title("Norm violation cost by norm")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    return fig, ax
+
+
+def short_label(analysis: Analysis, config: str) -> str:
+    """``Adaptive (δ = 0.1) · cautious · in-distribution`` (``no filter`` when ablated)."""
+    row = analysis.configs.loc[config]
+    parts = [method_label(row["method"], row["delta"], row["beta"]), str(row["profile"]),
+             str(row["env"])]
+    if not row["filter"]:
+        parts.insert(1, "no filter")
+    return " · ".join(parts)
+
+
+def breakdown_inputs(analysis: Analysis) -> list[str]:
+    """The tables' configurations (filter on, paper parameters, no variants), in table order."""
+    configs = analysis.configs
+    keep = configs[configs["filter"].astype(bool) & (configs["variant"] == "")
+                   & (configs["delta"].isna() | (configs["delta"] == PAPER_DELTA))]
+    return sorted(map(str, keep.index), key=lambda c: (
+        str(configs.at[c, "env"]), str(configs.at[c, "profile"]),
+        METHOD_ORDER.index(configs.at[c, "method"]) if configs.at[c, "method"] in METHOD_ORDER
+        else len(METHOD_ORDER)))
+
+
+# ----------------------------------------------------------------------------- saving
+def save(fig: Figure, directory: Path, name: str) -> list[Path]:
+    """Write ``<directory>/<name>.png`` (150 dpi) and ``.pdf``; returns the paths."""
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = [directory / f"{name}.png", directory / f"{name}.pdf"]
+    for path in paths:
+        fig.savefig(path, dpi=150)
+    return paths

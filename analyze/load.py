@@ -1,0 +1,477 @@
+"""Loading SCPS logs into pandas DataFrames: one row per step, per episode and per run.
+
+A *run* is one log file: one (configuration, experiment). :func:`load` reads any mix of files
+and directories (searched recursively for ``*.mcap`` and ``*.mcap.partial``) with the fast
+reader of :mod:`analyze.logread` and builds every column from numpy arrays directly.
+
+Configuration columns (steps, episodes, runs): ``config`` (the id: the recorder's directory
+slug, e.g. ``in-distribution__adaptive__cautious__delta0.1``, with ``__model<sha8>`` /
+``__seed<base>`` appended when runs of one slug differ in model or base seed), ``method``,
+``profile``, ``delta`` (KL budget; NaN unless adaptive), ``beta`` (fixed temperature; NaN unless
+fixed), ``filter``, ``env``, ``experiment``, ``run`` (row of the runs table) and ``dt_s`` (policy
+period [s]).
+
+Step columns: the log's scalar fields (``episode``, ``step``, ``is_first``, ``is_last``,
+``is_terminal``, ``sim_time_s``, ``kl``, ``branch``, ``action``, ``reward``, ``speed`` [m/s],
+``crashed``, ``ttc_front`` [s], ``seed``, ``truncated``; the solved temperature ``beta`` is
+renamed ``beta_solved``), the ego's ``lane`` id and ``lanes_count`` (from the logged scene), and
+the executed action's costs: ``cost_exec`` (weighted norm cost), ``violation_exec`` (weighted
+constraint violation) and ``<Rule>_exec`` (0/1) for every constraint and norm class name (NaN
+when the run did not evaluate that constraint). With ``per_action=True`` every per-action field
+is also spread into five columns ``<field>_<ACTION>``, e.g. ``probs_shaped_FASTER``,
+``SpeedNorm_LANE_LEFT`` (NaN when not logged). Observations and scenes stay in the log.
+
+Episode columns: the ``Episode`` summary (``episode``, ``seed``, ``length``, ``crashed``,
+``truncated``, ``return``, ``cost``, ``violations``, ``mean_speed``) plus the configuration.
+
+Re-costing (:class:`RecostPlan`): while a run's scenes are in memory, its executed actions can be
+re-costed under other profiles (:func:`record.scenes.recost`). The result,
+:attr:`Dataset.recosted`, is a steps-like frame of *virtual runs*: the recorded run's rows (same
+``config``) with the cost columns and ``profile`` of the other profile; each virtual run is a
+row of the runs table with ``recosted_from`` (the recorded profile) and ``source_run``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from analyze.logread import RAGGED_COLUMNS, RawLog, find_logs, read_raw
+from record.logfile import ACTION_FIELDS, LogError
+from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, NORM_NAMES
+from scps.errors import ScpsError
+from scps.profiles import Profile, parse_profile
+
+RULE_NAMES: tuple[str, ...] = CONSTRAINT_NAMES + NORM_NAMES
+#: methods whose behaviour does not depend on the norms (filter: on the constraints only)
+PROFILE_INDEPENDENT = ("unsupervised", "filter")
+#: metadata keys every log must carry
+REQUIRED_METADATA = ("method", "filter", "delta", "beta", "profile", "profile_toml", "env",
+                     "env_config", "experiment")
+#: log scalar column -> step frame column
+STEP_SCALARS: dict[str, str] = {
+    "episode": "episode", "step": "step", "is_first": "is_first", "is_last": "is_last",
+    "is_terminal": "is_terminal", "sim_time_s": "sim_time_s", "beta": "beta_solved", "kl": "kl",
+    "branch": "branch", "action": "action", "reward": "reward", "speed": "speed",
+    "crashed": "crashed", "ttc_front": "ttc_front", "seed": "seed", "truncated": "truncated",
+}
+COST_COLUMNS: tuple[str, ...] = ("cost_exec", "violation_exec",
+                                 *(f"{name}_exec" for name in RULE_NAMES))
+_SCENE_NEEDED = ("scene_count", "scene_ego", "scene_lane", "scene_lanes_count")
+_STRING_CONFIG = ("config", "method", "profile", "env")
+
+
+# ----------------------------------------------------------------------------- runs
+@dataclass(frozen=True)
+class RunInfo:
+    """What the ``scps.run`` metadata says about one run (see the module docstring)."""
+
+    path: Path
+    slug: str
+    method: str
+    profile: Profile
+    delta: float
+    beta: float
+    filter: bool
+    env: str
+    experiment: int
+    base_seed: int
+    model_sha256: str
+    dt_s: float
+    planned_episodes: int
+
+    @classmethod
+    def from_metadata(cls, path: Path, metadata: dict[str, str]) -> RunInfo:
+        """Parse and check the metadata of the log at ``path``.
+
+        Raises:
+            LogError: a required key is missing or malformed.
+        """
+        from record.config import RunConfig
+
+        missing = [key for key in REQUIRED_METADATA if key not in metadata]
+        if missing:
+            raise LogError(f"{path}: SCPS log metadata lacks {', '.join(missing)}")
+        try:
+            method = metadata["method"]
+            delta, beta = float(metadata["delta"]), float(metadata["beta"])
+            filtered = bool(json.loads(metadata["filter"]))
+            env_config = json.loads(metadata["env_config"])
+            profile = _parse_profile(metadata["profile_toml"], f"{path} (profile_toml)")
+            temperature = float(metadata.get("temperature", "1.0"))
+            sample = metadata.get("action_selection", "argmax") == "sample"
+            slug = RunConfig(env=metadata["env"], method=method, profile=metadata["profile"],
+                             delta=delta, beta=beta, filter=filtered, temperature=temperature,
+                             sample=sample).slug()
+            return cls(path=path, slug=slug, method=method, profile=profile,
+                       delta=delta if method == "adaptive" else float("nan"),
+                       beta=beta if method == "fixed" else float("nan"), filter=filtered,
+                       env=metadata["env"], experiment=int(metadata["experiment"]),
+                       base_seed=int(metadata.get("base_seed", "0")),
+                       model_sha256=metadata.get("model_sha256", ""),
+                       dt_s=1.0 / float(env_config.get("policy_frequency", 1)),
+                       planned_episodes=int(metadata.get("episodes", "0")))
+        except (ValueError, TypeError, AttributeError) as err:
+            raise LogError(f"{path}: malformed SCPS log metadata ({err})") from None
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_profile(text: str) -> Profile:
+    return parse_profile(text)
+
+
+def _parse_profile(text: str, source: str) -> Profile:
+    """The profile of a log's ``profile_toml`` (parsed once per distinct text)."""
+    try:
+        return _cached_profile(text)
+    except ScpsError:
+        return parse_profile(text, source)  # raises again, naming the file
+
+
+@dataclass(frozen=True)
+class RecostPlan:
+    """Which runs to re-cost under which profiles while loading.
+
+    Attributes:
+        every_run: re-cost every run under this profile (``--profile``); None for none.
+        stand_ins: re-cost runs of profile-independent methods under these profiles, to stand
+            in for configurations that were not recorded (the paper's Table 2 re-costs the
+            cautious unsupervised and filter-only runs under the efficient profile). Filter-only
+            runs only stand in for a profile with the same constraints.
+    """
+
+    every_run: Profile | None = None
+    stand_ins: tuple[Profile, ...] = ()
+
+    def profiles_for(self, run: RunInfo) -> list[Profile]:
+        """The profiles (other than its own) to re-cost ``run`` under."""
+        chosen: list[Profile] = []
+        if self.every_run is not None:
+            chosen.append(self.every_run)
+        if run.method in PROFILE_INDEPENDENT:
+            chosen += [p for p in self.stand_ins
+                       if run.method == "unsupervised" or same_constraints(p, run.profile)]
+        unique: dict[str, Profile] = {}
+        for profile in chosen:
+            if profile != run.profile:
+                unique.setdefault(profile.name, profile)
+        return list(unique.values())
+
+
+def same_constraints(a: Profile, b: Profile) -> bool:
+    """Whether two profiles make the same actions permissible (threshold, weights, options)."""
+    return (a.collision_ttc_s == b.collision_ttc_s and a.envelope_constraints ==
+            b.envelope_constraints and a.authors_rear_gap == b.authors_rear_gap
+            and dict(a.constraint_weights) == dict(b.constraint_weights))
+
+
+# ----------------------------------------------------------------------------- step arrays
+def _executed(columns: dict[str, np.ndarray], rows: np.ndarray, action: np.ndarray,
+              name: str) -> np.ndarray:
+    values = columns.get(name)
+    if values is None or values.shape[1] == 0:
+        return np.full(len(rows), np.nan)
+    return values[rows, action].astype(np.float64)
+
+
+def step_arrays(columns: dict[str, np.ndarray], *, per_action: bool = False
+                ) -> dict[str, np.ndarray]:
+    """The per-step columns of one run (module docstring) from its log columns.
+
+    Args:
+        columns: log columns of N steps (``record.logfile.read_columns`` layout); the scene
+            columns ``scene_count``, ``scene_ego``, ``scene_lane``, ``scene_lanes_count`` are used.
+        per_action: also spread every (N, 5) per-action field into ``<field>_<ACTION>``.
+
+    Returns:
+        name -> (N,) array.
+    """
+    out = {frame: columns[log] for log, frame in STEP_SCALARS.items()}
+    steps = len(out["step"])
+    rows, action = np.arange(steps), out["action"].astype(np.intp)
+    counts = columns["scene_count"].astype(np.int64)
+    first_vehicle = np.cumsum(counts) - counts
+    out["lane"] = columns["scene_lane"][first_vehicle + columns["scene_ego"]].astype(np.int16)
+    out["lanes_count"] = columns["scene_lanes_count"].astype(np.int16)
+    out.update(executed_costs(columns, rows, action))
+    if per_action:
+        for name in ACTION_FIELDS:
+            values = columns[name]
+            for k, label in enumerate(ACTION_NAMES):
+                out[f"{name}_{label}"] = (values[:, k] if values.shape[1] > k
+                                          else np.full(steps, np.nan))
+    return out
+
+
+def executed_costs(columns: dict[str, np.ndarray], rows: np.ndarray, action: np.ndarray
+                   ) -> dict[str, np.ndarray]:
+    """COST_COLUMNS of the executed actions: (N, 5) cost columns picked at (rows, action)."""
+    out = {"cost_exec": _executed(columns, rows, action, "cost"),
+           "violation_exec": _executed(columns, rows, action, "violation")}
+    for name in RULE_NAMES:
+        out[f"{name}_exec"] = _executed(columns, rows, action, name)
+    return out
+
+
+def recost_arrays(columns: dict[str, np.ndarray], profile: Profile) -> dict[str, np.ndarray]:
+    """COST_COLUMNS of the logged executed actions, re-evaluated under ``profile``.
+
+    Args:
+        columns: log columns with every scene column and ``action``.
+        profile: the profile to evaluate the logged scenes under.
+
+    Returns:
+        name -> (N,) array; a constraint the profile does not enable is NaN.
+    """
+    from record.scenes import recost
+
+    breakdown = recost(columns, profile)
+    as_columns = {"cost": breakdown.cost, "violation": breakdown.violation,
+                  **breakdown.constraints, **breakdown.norms}
+    action = columns["action"].astype(np.intp)
+    return executed_costs(as_columns, np.arange(len(action)), action)
+
+
+# ----------------------------------------------------------------------------- dataset
+@dataclass
+class Dataset:
+    """Everything loaded (see the module docstring for the columns).
+
+    Attributes:
+        steps: one row per step of every recorded run.
+        episodes: one row per finished episode.
+        runs: one row per run: the recorded files, then the virtual re-costed runs
+            (``recosted_from`` = the recorded profile, ``source_run`` = the recorded row).
+        recosted: steps of the virtual re-costed runs (same columns as ``steps``).
+        profiles: profile name -> Profile, for every profile seen or re-costed under.
+        notes: human-readable remarks: skipped files, incomplete episodes left out.
+    """
+
+    steps: pd.DataFrame
+    episodes: pd.DataFrame
+    runs: pd.DataFrame
+    recosted: pd.DataFrame
+    profiles: dict[str, Profile] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class FileState:
+    """What a log file held beyond its steps: completeness and its episodes' summaries."""
+
+    path: Path
+    episodes: int
+    truncated: bool
+    incomplete_episodes: int
+    summaries: dict[str, np.ndarray]
+
+    @classmethod
+    def of(cls, raw: RawLog) -> FileState:
+        """The state of a read log (the decoded messages themselves are not kept)."""
+        return cls(raw.path, len(raw.episodes), raw.truncated, raw.incomplete_episodes,
+                   raw.summaries())
+
+
+@dataclass
+class _Loaded:
+    info: RunInfo
+    raw: FileState
+    steps: dict[str, np.ndarray]
+    recosted: dict[str, dict[str, np.ndarray]]
+
+
+def _load_one(path: Path, plan: RecostPlan, per_action: bool) -> _Loaded:
+    raw = read_raw(path)
+    info = RunInfo.from_metadata(path, raw.metadata)
+    profiles = plan.profiles_for(info)
+    needed = {*STEP_SCALARS, "cost", "violation", *RULE_NAMES, *_SCENE_NEEDED}
+    if per_action:
+        needed.update(ACTION_FIELDS)
+    if profiles:
+        needed.update(RAGGED_COLUMNS, {"scene_lane_width_m", "scene_vehicle_length_m",
+                                       "scene_target_speeds_mps"})
+    columns = raw.columns(needed)
+    if not columns:
+        return _Loaded(info, FileState.of(raw), {}, {})
+    missing = sorted(needed - set(columns) - set(RULE_NAMES))
+    if missing:
+        raise LogError(f"{path}: SCPS log lacks step column(s) {', '.join(missing)}")
+    steps = step_arrays(columns, per_action=per_action)
+    recosted = {p.name: recost_arrays(columns, p) for p in profiles}
+    return _Loaded(info, FileState.of(raw), steps, recosted)
+
+
+def load(paths: Sequence[str | Path], *, per_action: bool = False, skip_bad: bool = False,
+         recost: RecostPlan | None = None,
+         warn: Callable[[str], None] | None = None) -> Dataset:
+    """Load logs into a :class:`Dataset`.
+
+    Args:
+        paths: files and directories (searched recursively).
+        per_action: add the ``<field>_<ACTION>`` columns to ``steps``.
+        skip_bad: leave out unreadable files (with a note and a ``warn`` call) instead of
+            raising, as long as at least one file is readable.
+        recost: which runs to re-cost under which profiles.
+        warn: called with the note on each skipped file as it arises (e.g. print to stderr).
+
+    Returns:
+        The dataset.
+
+    Raises:
+        ScpsError: no logs found; an unreadable file (without ``skip_bad``, naming it); no
+            readable file at all; two files of the same configuration and experiment.
+    """
+    plan = recost or RecostPlan()
+    notes: list[str] = []
+
+    def note(text: str, *, problem: bool = False) -> None:
+        notes.append(text)
+        if problem and warn is not None:
+            warn(text)
+
+    loaded: list[_Loaded] = []
+    bad: list[str] = []
+    for path in find_logs(paths):
+        try:
+            loaded.append(_load_one(path, plan, per_action))
+        except ScpsError as err:
+            if not skip_bad:
+                raise
+            bad.append(str(err))
+            note(f"skipped {err}", problem=True)
+    if not loaded:
+        raise ScpsError("no readable SCPS log: " + "; ".join(bad))
+    for item in loaded:
+        _note_incomplete(item, note)
+    return _assemble(loaded, plan, notes)
+
+
+def _note_incomplete(item: _Loaded, note: Callable[[str], None]) -> None:
+    raw, planned = item.raw, item.info.planned_episodes
+    finished = raw.episodes
+    if raw.truncated or raw.incomplete_episodes or finished < planned:
+        state = "truncated log" if raw.truncated else "log"
+        note(f"{raw.path}: {state} with {finished} finished episode(s) of {planned} planned; "
+             f"{raw.incomplete_episodes} incomplete episode(s) left out")
+
+
+def config_ids(infos: Sequence[RunInfo]) -> list[str]:
+    """The configuration id of each recorded run (see the module docstring).
+
+    Raises:
+        ScpsError: two runs with the same id and experiment.
+    """
+    models: dict[str, set[str]] = {}
+    seeds: dict[str, set[int]] = {}
+    for info in infos:
+        models.setdefault(info.slug, set()).add(info.model_sha256)
+        seeds.setdefault(info.slug, set()).add(info.base_seed)
+    ids = []
+    for info in infos:
+        suffix = f"__model{info.model_sha256[:8]}" if len(models[info.slug]) > 1 else ""
+        suffix += f"__seed{info.base_seed}" if len(seeds[info.slug]) > 1 else ""
+        ids.append(info.slug + suffix)
+    seen: dict[tuple[str, int], Path] = {}
+    for config, info in zip(ids, infos, strict=True):
+        other = seen.setdefault((config, info.experiment), info.path)
+        if other != info.path:
+            raise ScpsError(f"two logs of configuration {config} experiment {info.experiment}: "
+                            f"{other} and {info.path}")
+    return ids
+
+
+def with_profile(config_id: str, profile: str) -> str:
+    """The id of the same configuration under another profile (the slug's third part)."""
+    parts = config_id.split("__")
+    parts[2] = profile
+    return "__".join(parts)
+
+
+def variant(config_id: str) -> str:
+    """The id's parts that are neither env, method, profile, delta nor beta (e.g. ``temp2``)."""
+    parts = config_id.split("__")[3:]
+    return "__".join(p for p in parts if not p.startswith(("delta", "beta")))
+
+
+@dataclass
+class _Entry:
+    """One row of the runs table: a recorded run or a re-costed virtual one."""
+
+    config: str
+    profile: Profile
+    item: _Loaded
+    steps: dict[str, np.ndarray]
+    source: int | None = None
+
+
+def _assemble(loaded: list[_Loaded], plan: RecostPlan, notes: list[str]) -> Dataset:
+    ids = config_ids([item.info for item in loaded])
+    profiles = {item.info.profile.name: item.info.profile for item in loaded}
+    profiles.update({p.name: p for p in (*plan.stand_ins, *filter(None, [plan.every_run]))})
+    recorded = [_Entry(config, item.info.profile, item, item.steps)
+                for config, item in zip(ids, loaded, strict=True)]
+    virtual = [_Entry(ids[index], profiles[name], item, {**item.steps, **costs}, index)
+               for index, item in enumerate(loaded) for name, costs in item.recosted.items()]
+    rows = _run_rows(recorded + virtual)
+    dtypes = {name: pd.CategoricalDtype(list(dict.fromkeys(row[name] for row in rows)))
+              for name in _STRING_CONFIG}
+    first = len(recorded)
+    steps = _frame(rows[:first], 0, dtypes, [e.steps for e in recorded], "step")
+    recosted = _frame(rows[first:], first, dtypes, [e.steps for e in virtual], "step")
+    episodes = _frame(rows[:first], 0, dtypes, [item.raw.summaries for item in loaded],
+                      "episode")
+    return Dataset(steps, episodes, pd.DataFrame(rows), recosted, profiles, notes)
+
+
+def _run_rows(entries: list[_Entry]) -> list[dict[str, Any]]:
+    """The rows of the runs table."""
+    rows = []
+    for entry in entries:
+        info, raw = entry.item.info, entry.item.raw
+        rows.append({
+            "config": entry.config, "method": info.method, "profile": entry.profile.name,
+            "delta": info.delta, "beta": info.beta, "filter": info.filter, "env": info.env,
+            "experiment": info.experiment, "base_seed": info.base_seed,
+            "model_sha256": info.model_sha256, "dt_s": info.dt_s, "path": str(info.path),
+            "planned_episodes": info.planned_episodes, "episodes": raw.episodes,
+            "steps": len(entry.steps.get("step", ())), "truncated": raw.truncated,
+            "incomplete_episodes": raw.incomplete_episodes,
+            "variant": variant(entry.config),
+            "recosted_from": None if entry.source is None else info.profile.name,
+            "source_run": -1 if entry.source is None else entry.source,
+            **{f"weight_{norm}": float(entry.profile.norm_weights[norm]) for norm in NORM_NAMES},
+        })
+    return rows
+
+
+def _config_columns(rows: list[dict[str, Any]], first: int,
+                    dtypes: dict[str, pd.CategoricalDtype], run_index: np.ndarray
+                    ) -> dict[str, Any]:
+    """Configuration columns of the runs ``rows[run_index]`` (numbered from ``first``)."""
+    out: dict[str, Any] = {}
+    for name, dtype in dtypes.items():
+        code = {value: k for k, value in enumerate(dtype.categories)}
+        codes = np.array([code[row[name]] for row in rows], dtype=np.int32)
+        out[name] = pd.Categorical.from_codes(codes[run_index], dtype=dtype)
+    for name, dtype in (("delta", np.float64), ("beta", np.float64), ("dt_s", np.float64),
+                        ("filter", bool), ("experiment", np.int64)):
+        out[name] = np.array([row[name] for row in rows], dtype=dtype)[run_index]
+    out["run"] = (run_index + first).astype(np.int32)
+    return out
+
+
+def _frame(rows: list[dict[str, Any]], first: int, dtypes: dict[str, pd.CategoricalDtype],
+           parts: list[dict[str, np.ndarray]], length: str) -> pd.DataFrame:
+    """Configuration columns plus the concatenated ``parts`` (one per run of ``rows``)."""
+    lengths = np.array([len(p[length]) if p else 0 for p in parts], dtype=np.int64)
+    run_index = np.repeat(np.arange(len(rows)), lengths)
+    names = next((list(p) for p in parts if p), [])
+    data = {name: np.concatenate([p[name] for p in parts if p]) for name in names}
+    return pd.DataFrame({**_config_columns(rows, first, dtypes, run_index), **data}, copy=False)

@@ -1,0 +1,488 @@
+"""Finding SCPS MCAP logs (:func:`find_logs`) and reading them fast and strictly (:func:`read_raw`).
+
+It reads what :func:`record.logfile.read_log` / :func:`record.logfile.read_columns` read — the
+``scps.run`` metadata and the finished episodes' ``Episode`` messages, whose typed ``Column``
+records hold every step — but walks the MCAP records itself over one ``bytes`` buffer instead
+of going through ``mcap.stream_reader`` record objects, which is what makes loading fast
+(step messages are skipped by their length prefix, never parsed).
+
+It also separates the two ways a file can end early, which ``read_log`` reports alike:
+
+* **torn tail** (a writer killed, or still running): the file stops at or inside its last
+  record, or has no footer. Every complete record before the tear is used;
+  :attr:`RawLog.truncated` is True.
+* **corruption**: a record that is complete but wrong (chunk CRC, data-section CRC,
+  undecodable compression or protobuf, malformed records inside a chunk, episode columns of the
+  wrong size). That raises :class:`record.logfile.LogError` naming the file and the byte offset:
+  a corrupt file never yields a silent partial result.
+
+Missing files, files that are not MCAP, MCAP files of other schemas, and SCPS logs of another
+schema version raise ``LogError`` exactly as ``read_log`` does.
+"""
+
+from __future__ import annotations
+
+import struct
+import threading
+import zlib
+from collections.abc import Collection, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from record import schema
+from record.logfile import PARTIAL_SUFFIX, LogError
+from scps.errors import ScpsError
+
+MAGIC = b"\x89MCAP0\r\n"
+_FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
+_MESSAGE_INDEX, _METADATA, _DATA_END = 0x07, 0x0C, 0x0F
+_TOPICS = (schema.STEP_TOPIC, schema.EPISODE_TOPIC)
+_RECORD = struct.Struct("<BQ")
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, crc
+_MESSAGE_HEAD = 22  # channel id u16, sequence u32, log time u64, publish time u64
+_ENTRY = struct.Struct("<QQ")  # a MessageIndex entry: log time, offset in the chunk
+#: fields of the Episode message summarising an episode, with their numpy dtype
+SUMMARY_FIELDS: dict[str, str] = {
+    "episode": "<u4", "seed": "<u8", "length": "<u4", "crashed": "|b1", "truncated": "|b1",
+    "return": "<f8", "cost": "<f8", "violations": "<u4", "mean_speed": "<f8",
+}
+#: ragged step columns: their rows are vehicles (sum of ``scene_count``), not steps
+RAGGED_COLUMNS = frozenset(f"scene_{name}" for name in (
+    "x_m", "y_m", "vx_mps", "speed_mps", "heading_rad", "lane", "target_lane"))
+
+
+class _TornError(Exception):
+    """The buffer ends inside a record."""
+
+
+class _CorruptError(Exception):
+    """A complete record with wrong content."""
+
+
+@dataclass
+class RawLog:
+    """One log file as read by :func:`read_raw`.
+
+    Attributes:
+        path: the file.
+        metadata: the ``scps.run`` record (str -> str).
+        episodes: the finished episodes' decoded ``Episode`` messages, in file order.
+        incomplete_steps: step messages after the last finished episode.
+        truncated: the file has no (valid) footer: its writer was killed or is still running.
+    """
+
+    path: Path
+    metadata: dict[str, str]
+    episodes: list[Any]
+    incomplete_steps: int
+    truncated: bool
+
+    @property
+    def incomplete_episodes(self) -> int:
+        """Started but unfinished episodes left out (0 or 1).
+
+        1 when step messages follow the last finished episode, or when the file is truncated
+        before all planned episodes (metadata ``episodes``) were written: a recorder keeps the
+        episode it is simulating in memory until it ends, so a killed one loses exactly one.
+        """
+        planned = int(self.metadata.get("episodes", "0") or 0)
+        torn_early = self.truncated and len(self.episodes) < planned
+        return int(self.incomplete_steps > 0 or torn_early)
+
+    @property
+    def steps(self) -> int:
+        """Steps of the finished episodes."""
+        return int(sum(e.length for e in self.episodes))
+
+    def summaries(self) -> dict[str, np.ndarray]:
+        """The episodes' summary fields (SUMMARY_FIELDS), each an (E,) array."""
+        return {name: np.fromiter((getattr(e, name) for e in self.episodes), dtype=dtype,
+                                  count=len(self.episodes))
+                for name, dtype in SUMMARY_FIELDS.items()}
+
+    def columns(self, names: Collection[str] | None = None) -> dict[str, np.ndarray]:
+        """Step columns of all finished episodes, concatenated (the layout of ``read_columns``).
+
+        Args:
+            names: columns to return (default all). Names the log lacks are left out.
+
+        Returns:
+            name -> (N, ...) array over the N steps (ragged scene columns: over the vehicles).
+
+        Raises:
+            LogError: a column whose size disagrees with the episode's length.
+        """
+        return _concatenate_columns(self.path, self.episodes, names)
+
+
+def _string(buf: bytes, offset: int, end: int) -> tuple[str, int]:
+    (size,) = _U32.unpack_from(buf, offset)
+    stop = offset + 4 + size
+    if stop > end:
+        raise _CorruptError("string overruns its record")
+    return buf[offset + 4:stop].decode("utf-8"), stop
+
+
+def _string_map(buf: bytes, offset: int, end: int) -> dict[str, str]:
+    (size,) = _U32.unpack_from(buf, offset)
+    offset, stop = offset + 4, offset + 4 + size
+    if stop > end:
+        raise _CorruptError("map overruns its record")
+    out: dict[str, str] = {}
+    while offset < stop:
+        key, offset = _string(buf, offset, stop)
+        out[key], offset = _string(buf, offset, stop)
+    return out
+
+
+_LOCAL = threading.local()
+
+
+def _zstd() -> Any:
+    """This thread's zstd decompressor (they are not thread-safe)."""
+    decompressor = getattr(_LOCAL, "zstd", None)
+    if decompressor is None:
+        import zstandard
+
+        decompressor = _LOCAL.zstd = zstandard.ZstdDecompressor()
+    return decompressor
+
+
+def _decompress(compression: str, data: bytes | memoryview, size: int) -> bytes:
+    if compression == "":
+        return bytes(data)
+    if compression == "zstd":
+        return bytes(_zstd().decompress(data, max_output_size=size))
+    if compression == "lz4":
+        import lz4.frame
+
+        return bytes(lz4.frame.decompress(data))
+    raise _CorruptError(f"unsupported chunk compression {compression!r}")
+
+
+class _Scanner:
+    """State of one pass over a file's records."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.channels: dict[int, str] = {}
+        self.metadata: dict[str, str] | None = None
+        self.payloads: list[bytes] = []
+        self.pending = 0
+
+    def need_metadata(self) -> None:
+        if self.metadata is None:
+            raise LogError(f"{self.path}: not an SCPS log (no '{schema.RUN_METADATA}' "
+                           "metadata record)")
+
+    def record(self, opcode: int, buf: bytes, body: int, end: int) -> None:
+        """Handle one record found at top level or inside a chunk."""
+        if opcode == _MESSAGE:
+            self.need_metadata()
+            (channel,) = _U16.unpack_from(buf, body)
+            topic = self.channels.get(channel)
+            if topic == schema.STEP_TOPIC:
+                self.pending += 1
+            elif topic == schema.EPISODE_TOPIC:
+                self.payloads.append(buf[body + _MESSAGE_HEAD:end])
+                self.pending = 0
+        elif opcode == _CHANNEL:
+            (channel,) = _U16.unpack_from(buf, body)
+            self.channels[channel], _ = _string(buf, body + 4, end)
+        elif opcode == _SCHEMA:
+            name, offset = _string(buf, body + 2, end)
+            encoding, _ = _string(buf, offset, end)
+            if encoding != "protobuf" or not name.startswith("scps.log."):
+                raise LogError(f"{self.path}: not an SCPS log (schema {name!r})")
+        elif opcode == _METADATA:
+            name, offset = _string(buf, body, end)
+            if name == schema.RUN_METADATA:
+                self.metadata = _check_version(self.path, _string_map(buf, offset, end))
+
+    def chunk(self, buf: bytes, body: int, end: int,
+              index: dict[int, tuple[int, int]] | None = None) -> None:
+        """Decompress one chunk and handle the records inside.
+
+        Args:
+            buf: the file.
+            body, end: the chunk record's content.
+            index: channel id -> (start, count) of its (log time, offset) entries in ``buf``,
+                from the MessageIndex records that follow the chunk; when it covers only known
+                step / episode channels, the episode messages are read at their offsets and the
+                step messages just counted. A chunk
+                of step messages only (a writer that flushes the steps and the episode summary
+                into separate chunks) is counted without being decompressed or CRC-checked.
+        """
+        if index and self.metadata is not None and all(
+                self.channels.get(c) == schema.STEP_TOPIC for c in index):
+            self.pending += sum(count for _, count in index.values())
+            return  # only step messages: counted from the index, never decompressed
+        _, _, size, crc = _CHUNK_HEAD.unpack_from(buf, body)
+        compression, offset = _string(buf, body + _CHUNK_HEAD.size, end)
+        (length,) = struct.unpack_from("<Q", buf, offset)
+        if offset + 8 + length > end:
+            raise _CorruptError("chunk data overruns the chunk record")
+        data = _decompress(compression, memoryview(buf)[offset + 8:offset + 8 + length], size)
+        if len(data) != size or (crc and zlib.crc32(data) != crc):
+            raise _CorruptError("chunk CRC or size mismatch")
+        if index and self.metadata is not None and all(
+                self.channels.get(c) in _TOPICS for c in index):
+            self._indexed(data, buf, index)
+        else:
+            self._walk(data)
+
+    def _indexed(self, data: bytes, buf: bytes, index: dict[int, tuple[int, int]]) -> None:
+        episodes: list[int] = []
+        for channel, (start, count) in index.items():
+            if self.channels[channel] == schema.EPISODE_TOPIC:
+                episodes += [o for _, o in _ENTRY.iter_unpack(buf[start:start + 16 * count])]
+        for start in sorted(episodes):
+            if start + _RECORD.size + 2 > len(data):
+                raise _CorruptError("message index points outside its chunk")
+            opcode, record_length = _RECORD.unpack_from(data, start)
+            stop = start + _RECORD.size + record_length
+            if opcode != _MESSAGE or stop > len(data):
+                raise _CorruptError("message index points at no message")
+            self.payloads.append(data[start + _RECORD.size + _MESSAGE_HEAD:stop])
+        steps = [(start, count) for channel, (start, count) in index.items()
+                 if self.channels[channel] == schema.STEP_TOPIC]
+        if not episodes:
+            self.pending += sum(count for _, count in steps)
+            return
+        last = max(episodes)
+        self.pending = sum(int(np.count_nonzero(
+            np.frombuffer(buf, dtype="<u8", count=2 * count, offset=start)[1::2] > last))
+            for start, count in steps)
+
+    def _walk(self, data: bytes) -> None:
+        step_channels = {c for c, topic in self.channels.items() if topic == schema.STEP_TOPIC}
+        inner, stop = 0, len(data)
+        while inner < stop:
+            if inner + _RECORD.size > stop:
+                raise _CorruptError("record header overruns its chunk")
+            opcode, record_length = _RECORD.unpack_from(data, inner)
+            body_start = inner + _RECORD.size
+            inner = body_start + record_length
+            if inner > stop:
+                raise _CorruptError("record overruns its chunk")
+            if (opcode == _MESSAGE and self.metadata is not None
+                    and _U16.unpack_from(data, body_start)[0] in step_channels):
+                self.pending += 1  # the hot path: a step message, counted and skipped
+            else:
+                self.record(opcode, data, body_start, inner)
+                if opcode == _CHANNEL:
+                    step_channels = {c for c, topic in self.channels.items()
+                                     if topic == schema.STEP_TOPIC}
+
+
+def _check_version(path: Path, metadata: dict[str, str]) -> dict[str, str]:
+    version = metadata.get("schema_version", "")
+    if version != str(schema.SCHEMA_VERSION):
+        raise LogError(f"{path}: unsupported SCPS log schema version {version!r} "
+                       f"(this reader supports {schema.SCHEMA_VERSION})")
+    return metadata
+
+
+def _message_index(buf: bytes, body: int, end: int) -> tuple[int, tuple[int, int]]:
+    """(channel id, (start, count)) of a MessageIndex record's (log time, offset) entries."""
+    (channel,) = _U16.unpack_from(buf, body)
+    (size,) = _U32.unpack_from(buf, body + 2)
+    if size % 16 or body + 6 + size > end:
+        raise _CorruptError("malformed message index")
+    return channel, (body + 6, size // 16)
+
+
+def _scan(buf: bytes, scanner: _Scanner) -> bool:
+    """Walk the top-level records; return True if the file is torn (no valid footer).
+
+    A chunk is handled once the MessageIndex records after it have been read (or when the next
+    other record, the end of the file or a tear shows that they are missing).
+    """
+    offset, size = len(MAGIC), len(buf)
+    chunk: tuple[int, int] | None = None
+    index: dict[int, tuple[int, int]] = {}
+
+    def flush(use_index: bool) -> None:
+        nonlocal chunk
+        if chunk is not None:
+            body, end = chunk
+            chunk = None
+            try:
+                scanner.chunk(buf, body, end, index if use_index else None)
+            except LogError:
+                raise
+            except Exception as err:  # noqa: BLE001 - decompressors raise their own types
+                detail = err if isinstance(err, _CorruptError) else f"{type(err).__name__}: {err}"
+                raise _CorruptError(f"{detail} in the chunk at byte {body - _RECORD.size}") \
+                    from None
+
+    while True:
+        if offset == size:
+            flush(use_index=False)
+            return True
+        opcode, length = _RECORD.unpack_from(buf, offset) if offset + _RECORD.size <= size \
+            else (0, size)
+        body, end = offset + _RECORD.size, offset + _RECORD.size + length
+        if end > size:
+            flush(use_index=False)
+            raise _TornError
+        if opcode == _MESSAGE_INDEX and chunk is not None:
+            channel, entries = _message_index(buf, body, end)
+            index[channel] = entries
+            offset = end
+            continue
+        flush(use_index=True)
+        if opcode == _CHUNK:
+            chunk, index = (body, end), {}
+        elif opcode == _DATA_END:
+            (crc,) = _U32.unpack_from(buf, body)
+            if crc and zlib.crc32(memoryview(buf)[:offset]) != crc:
+                raise _CorruptError("data section CRC mismatch")
+        elif opcode == _FOOTER:
+            return buf[end:end + len(MAGIC)] != MAGIC
+        else:
+            scanner.record(opcode, buf, body, end)
+        offset = end
+
+
+def read_raw(path: str | Path) -> RawLog:
+    """Read one SCPS log: metadata, finished episodes, what was left out.
+
+    Args:
+        path: an ``.mcap`` (or ``.mcap.partial``) file written by ``record.logfile.LogWriter``.
+
+    Returns:
+        The :class:`RawLog`.
+
+    Raises:
+        LogError: missing file, not MCAP, not an SCPS log, unsupported schema version, or
+            corrupt content (see the module docstring).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise LogError(f"{path}: no such log file")
+    buf = path.read_bytes()
+    if buf[:len(MAGIC)] != MAGIC:
+        raise LogError(f"{path}: not a readable MCAP file (no MCAP magic)")
+    scanner = _Scanner(path)
+    try:
+        truncated = _scan(buf, scanner)
+    except _TornError:
+        truncated = True
+    except (_CorruptError, struct.error, UnicodeDecodeError, ValueError) as err:
+        if isinstance(err, LogError):
+            raise
+        detail = err if isinstance(err, _CorruptError) else f"{type(err).__name__}: {err}"
+        raise LogError(f"{path}: corrupt log ({detail})") from None
+    except Exception as err:  # noqa: BLE001 - decompressors raise their own error types
+        raise LogError(f"{path}: corrupt log ({type(err).__name__}: {err})") from None
+    if scanner.metadata is None:
+        if truncated:
+            raise LogError(f"{path}: not a readable MCAP file (it ends before its "
+                           f"'{schema.RUN_METADATA}' metadata record)")
+        scanner.need_metadata()
+    assert scanner.metadata is not None
+    return RawLog(path, scanner.metadata, _decode_episodes(path, scanner.payloads),
+                  scanner.pending, truncated)
+
+
+def _decode_episodes(path: Path, payloads: Iterable[bytes]) -> list[Any]:
+    episodes = []
+    for number, payload in enumerate(payloads):
+        try:
+            episodes.append(schema.Episode.FromString(payload))
+        except Exception as err:  # noqa: BLE001 - protobuf's DecodeError
+            raise LogError(f"{path}: corrupt log (episode message {number}: {err})") from None
+    return episodes
+
+
+def _concatenate_columns(path: Path, episodes: list[Any],
+                         names: Collection[str] | None) -> dict[str, np.ndarray]:
+    if not episodes:
+        return {}
+    first = episodes[0].columns
+    targets = [(j, c.name, c.dtype) for j, c in enumerate(first)
+               if names is None or c.name in names]
+    tails = {c.name: tuple(c.shape[1:]) for c in first}
+    parts: dict[str, list[bytes]] = {name: [] for _, name, _ in targets}
+    try:
+        for episode in episodes:
+            columns = episode.columns
+            for j, name, dtype in targets:
+                column = columns[j]
+                if column.name != name or column.dtype != dtype:
+                    raise IndexError(name)
+                parts[name].append(column.data)
+        out = {name: _join(b"".join(parts[name]), dtype, tails[name])
+               for _, name, dtype in targets}
+    except (IndexError, ValueError):  # episodes laid out differently: the general path
+        out = _concatenate_by_name(episodes, {name for _, name, _ in targets})
+    _check_rows(path, out, int(sum(e.length for e in episodes)))
+    return out
+
+
+def _join(data: bytes, dtype: str, tail: tuple[int, ...]) -> np.ndarray:
+    """One column's concatenated bytes as an (N, *tail) array."""
+    if 0 in tail:
+        return np.zeros((0, *tail), dtype=dtype)
+    return np.frombuffer(data, dtype=np.dtype(dtype)).reshape((-1, *tail))
+
+
+def _concatenate_by_name(episodes: list[Any], names: set[str]) -> dict[str, np.ndarray]:
+    """Columns matched by name in every episode, cast to a common dtype by numpy."""
+    pieces: dict[str, list[np.ndarray]] = {}
+    for episode in episodes:
+        for column in episode.columns:
+            if column.name in names:
+                pieces.setdefault(column.name, []).append(
+                    np.frombuffer(column.data, dtype=np.dtype(column.dtype))
+                    .reshape(tuple(column.shape)))
+    return {name: np.concatenate(arrays) for name, arrays in pieces.items()}
+
+
+def _check_rows(path: Path, columns: dict[str, np.ndarray], steps: int) -> None:
+    """Every column must have one row per step (ragged scene columns: per vehicle)."""
+    counts = columns.get("scene_count")
+    vehicles = int(counts.sum()) if counts is not None else None
+    for name, values in columns.items():
+        if 0 in values.shape[1:]:
+            columns[name] = np.zeros((steps, *values.shape[1:]), dtype=values.dtype)
+            continue
+        rows = vehicles if name in RAGGED_COLUMNS else steps
+        if rows is not None and len(values) != rows:
+            raise LogError(f"{path}: corrupt log (column {name!r} has {len(values)} rows, "
+                           f"expected {rows})")
+
+
+def find_logs(paths: Sequence[str | Path]) -> list[Path]:
+    """The log files named by ``paths``: files as given, directories searched recursively.
+
+    A ``X.mcap.partial`` next to a complete ``X.mcap`` is left out (the complete one wins).
+
+    Raises:
+        ScpsError: no paths, a path that does not exist, or no logs found.
+    """
+    if not paths:
+        raise ScpsError("no log paths given")
+    found: dict[Path, Path] = {}
+    for item in map(Path, paths):
+        if item.is_dir():
+            candidates = sorted([*item.rglob("*.mcap"), *item.rglob(f"*.mcap{PARTIAL_SUFFIX}")])
+        elif item.exists():
+            candidates = [item]
+        else:
+            raise ScpsError(f"{item}: no such file or directory")
+        for candidate in candidates:
+            found.setdefault(candidate.resolve(), candidate)
+    logs = [path for key, path in sorted(found.items())
+            if not (key.name.endswith(PARTIAL_SUFFIX)
+                    and key.with_name(key.name[:-len(PARTIAL_SUFFIX)]) in found)]
+    if not logs:
+        raise ScpsError(f"no SCPS logs (*.mcap, *.mcap{PARTIAL_SUFFIX}) found under "
+                        + ", ".join(map(str, paths)))
+    return logs
