@@ -2,7 +2,7 @@
 
 Small modules, each over plain arrays / DataFrames (see ``analyze/README.md``):
 
-* :mod:`analyze.logread` — find logs, read them fast and strictly (torn tails vs corruption);
+* :mod:`record.logread` — find logs, read them fast and strictly (torn tails vs corruption);
 * :mod:`analyze.load` — logs -> step / episode / run DataFrames, re-costing under other profiles;
 * :mod:`analyze.metrics` — per-(configuration, experiment) metrics;
 * :mod:`analyze.stats` — SEM, bootstrap and Poisson intervals, paired tests;

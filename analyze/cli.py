@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``scps analyze``."""
     import json
 
-    from analyze.logread import find_logs
+    from record.logread import find_logs
     from scps.errors import ScpsError
     from scps.profiles import load_profile, shipped_profiles
 

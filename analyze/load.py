@@ -2,7 +2,7 @@
 
 A *run* is one log file: one (configuration, experiment). :func:`load` reads any mix of files
 and directories (searched recursively for ``*.mcap`` and ``*.mcap.partial``) with the fast
-reader of :mod:`analyze.logread` and builds every column from numpy arrays directly.
+reader of :mod:`record.logread` and builds every column from numpy arrays directly.
 
 Configuration columns (steps, episodes, runs): ``config`` (the id: the recorder's directory
 slug, e.g. ``in-distribution__adaptive__cautious__delta0.1``, with ``__model<sha8>`` /
@@ -43,8 +43,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from analyze.logread import RAGGED_COLUMNS, RawLog, find_logs, read_raw
 from record.logfile import ACTION_FIELDS, LogError
+from record.logread import RAGGED_COLUMNS, RawLog, find_logs, read_raw
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, NORM_NAMES
 from scps.errors import ScpsError
 from scps.profiles import Profile, parse_profile

@@ -108,8 +108,8 @@ def paper_grid_logs(directory: Path, episodes: int, experiments: int) -> tuple[i
 def loading(directory: Path) -> None:
     """Benchmark 1 (module docstring)."""
     from analyze.load import load
-    from analyze.logread import read_raw
     from record.logfile import read_columns
+    from record.logread import read_raw
 
     for vehicles in (21, 51):
         path = template(directory / f"load{vehicles}.mcap", env="in-distribution",

@@ -60,6 +60,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     import torch
 
@@ -68,15 +69,21 @@ def main() -> None:
     config = RunConfig(model=args.model, episodes=args.episodes, method="unsupervised")
     seeds = [episode_seed(config.base_seed, 0, e) for e in range(args.episodes)]
     with tempfile.TemporaryDirectory() as tmp:
-        bare_s, bare_steps = bare_greedy(env, policy, seeds)
-        full_s, full_steps = recorded(env, policy, config, args.episodes, Path(tmp) / "u.mcap")
-        adapt_s, adapt_steps = recorded(env, policy, config.with_(method="adaptive"),
-                                        args.episodes, Path(tmp) / "a.mcap")
+        # alternate the two measurements and keep each one's best round: the machine is noisy
+        bare_s = full_s = adapt_s = float("inf")
+        for round_index in range(args.rounds):
+            bare = bare_greedy(env, policy, seeds)
+            full = recorded(env, policy, config, args.episodes, Path(tmp) / f"u{round_index}.mcap")
+            adapt = recorded(env, policy, config.with_(method="adaptive"), args.episodes,
+                             Path(tmp) / f"a{round_index}.mcap")
+            bare_s, full_s, adapt_s = min(bare_s, bare[0]), min(full_s, full[0]), min(adapt_s, adapt[0])
+            bare_steps, full_steps, adapt_steps = bare[1], full[1], adapt[1]
         assert bare_steps == full_steps, "unsupervised must replay the greedy trajectories"
         print(f"bare greedy DQN      : {bare_steps} steps, {1e3 * bare_s / bare_steps:.2f} ms/step")
         print(f"recorder unsupervised: {full_steps} steps, {1e3 * full_s / full_steps:.2f} ms/step")
         print(f"recorder adaptive    : {adapt_steps} steps, {1e3 * adapt_s / adapt_steps:.2f} ms/step")
-        print(f"overhead (same episodes): {100 * (full_s / bare_s - 1):+.1f} % of the bare step")
+        print(f"overhead (same episodes, best of {args.rounds}): "
+              f"{100 * (full_s / bare_s - 1):+.1f} % of the bare step")
         print(f"overhead adaptive (per step): "
               f"{100 * ((adapt_s / adapt_steps) / (bare_s / bare_steps) - 1):+.1f} %")
         rates = {}

@@ -18,16 +18,18 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from record import schema
 from scps.errors import ScpsError
+
+if TYPE_CHECKING:
+    from record.logread import RawLog
 
 PARTIAL_SUFFIX = ".partial"
 _CHUNK_SIZE = 64 * 1024 * 1024  # bytes; never reached by one episode: chunks end at flush()
@@ -138,7 +140,7 @@ class LogWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream = self.partial.open("wb")
         self._writer = Writer(self._stream, chunk_size=_CHUNK_SIZE,
-                              compression=CompressionType.ZSTD)
+                              compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._writer.start(profile="scps", library=f"scps-log v{schema.SCHEMA_VERSION}")
         self._channels = {}
         for topic, message in ((schema.STEP_TOPIC, "Step"), (schema.EPISODE_TOPIC, "Episode")):
@@ -153,13 +155,19 @@ class LogWriter:
         return self
 
     def write_episode(self, record: EpisodeRecord) -> None:
-        """Append one finished episode (its steps, then its summary) and flush it to disk."""
+        """Append one finished episode and flush it to disk.
+
+        The step messages form one chunk and the episode message (summary and step columns) the
+        next, so fast readers skip the step chunks without decompressing them; an episode whose
+        episode message is missing (a kill between the two) reads as incomplete.
+        """
         last_ns = self._time_ns
         for sequence, message in enumerate(_step_messages(record.columns)):
             last_ns = self._time_ns + sequence * self._dt_ns
             self._writer.add_message(self._channels[schema.STEP_TOPIC], log_time=last_ns,
                                      data=message.SerializeToString(), publish_time=last_ns,
                                      sequence=sequence)
+        self._writer.flush()  # the steps' chunk; the episode message gets a chunk of its own
         episode = schema.Episode(
             **record.summary,
             columns=[encode_column(name, values) for name, values in record.columns.items()])
@@ -209,7 +217,7 @@ class LogContents:
 
 
 def _records(path: Path) -> Iterator[Any]:
-    """Yield records; raise _Torn at a torn tail after at least the header was read."""
+    """Yield the file's records through the plain mcap StreamReader."""
     with path.open("rb") as handle:
         reader = StreamReader(handle, validate_crcs=True)
         yield from reader.records
@@ -250,7 +258,7 @@ def _scan(path: Path, *, want_steps: bool) -> Iterator[tuple[str, Any]]:
                     yield "step", b""
     except LogError:
         raise
-    except (McapError, EOFError, ValueError, OSError, KeyError, IndexError) as err:
+    except Exception as err:  # noqa: BLE001 - whatever the mcap library raises on a bad tail
         if not meta_sent:
             raise LogError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})") \
                 from None
@@ -260,8 +268,11 @@ def _scan(path: Path, *, want_steps: bool) -> Iterator[tuple[str, Any]]:
     yield "end", torn
 
 
-def read_log(path: str | Path) -> LogContents:
-    """Read a log's metadata and finished episodes (with their step columns).
+def read_log_plain(path: str | Path) -> LogContents:
+    """Read a log with the plain mcap library (slow; the reference for :func:`read_log`).
+
+    Lenient: any unreadable tail after the metadata counts as truncation (it cannot tell a torn
+    tail from corruption; :func:`read_log` can).
 
     Raises:
         LogError: missing file, not MCAP, not an SCPS log, unsupported schema version.
@@ -286,19 +297,37 @@ def read_log(path: str | Path) -> LogContents:
     return LogContents(path, metadata, episodes, pending, torn)
 
 
+def read_log(path: str | Path) -> RawLog:
+    """Read a log's metadata and finished episodes (fast and strict, :mod:`record.logread`).
+
+    Raises:
+        LogError: missing file, not MCAP, not an SCPS log, unsupported schema version, or a
+            corrupt record (a torn tail is not an error: ``truncated`` is set instead).
+    """
+    from record.logread import read_raw
+
+    return read_raw(path)
+
+
+def read_columns(path: str | Path) -> tuple[RawLog, dict[str, np.ndarray]]:
+    """A log's contents and all finished episodes' step columns, concatenated over steps.
+
+    Returns:
+        The :class:`record.logread.RawLog` and a dict of arrays with the layout of
+        :class:`EpisodeRecord` columns (scene fields ragged, with ``scene_count``).
+    """
+    contents = read_log(path)
+    return contents, contents.columns()
+
+
 def episode_columns(episode: Any) -> dict[str, np.ndarray]:
     """The step columns of one decoded Episode message."""
     return {column.name: decode_column(column) for column in episode.columns}
 
 
-def read_columns(path: str | Path) -> tuple[LogContents, dict[str, np.ndarray]]:
-    """All finished episodes' step columns of a log, concatenated over steps.
-
-    Returns:
-        The log contents and a dict of arrays with the layout of :class:`EpisodeRecord` columns
-        (scene fields ragged, with ``scene_count``).
-    """
-    contents = read_log(path)
+def read_columns_plain(path: str | Path) -> tuple[LogContents, dict[str, np.ndarray]]:
+    """:func:`read_columns` through :func:`read_log_plain` (the slow reference)."""
+    contents = read_log_plain(path)
     per_episode = [episode_columns(e) for e in contents.episodes]
     if not per_episode:
         return contents, {}

@@ -90,7 +90,7 @@ class QPolicy:
         batch = obs.ndim > len(self.obs_shape)
         flat = np.asarray(obs, dtype=np.float32).reshape(-1, int(np.prod(self.obs_shape)))
         with torch.no_grad():
-            q = self.net(torch.from_numpy(flat)).numpy().astype(np.float64)
+            q = self.net(torch.tensor(flat)).numpy().astype(np.float64)
         return q if batch else q[0]
 
 

@@ -38,10 +38,10 @@ from analyze.load import (
     load,
     recost_arrays,
 )
-from analyze.logread import find_logs
 from analyze.metrics import action_rates, experiment_metrics
 from analyze.synth import episode_record, run_metadata, write_log
 from record.logfile import ACTION_FIELDS, read_columns
+from record.logread import find_logs
 from scps.errors import ScpsError
 from scps.profiles import load_profile
 
@@ -375,7 +375,7 @@ def test_golden_table2(known: Dataset) -> None:
 
 def test_runs_without_finished_episodes(known_logs: Path, tmp_path: Path) -> None:
     """A log torn inside its first episode: noted and left out; alone, a clear error."""
-    from analyze.logread import read_raw
+    from record.logread import read_raw
 
     log = write_log(tmp_path / "one.mcap", run_metadata(method="fixed", episodes=2),
                     [episode_record(0, ["IDLE"] * 20)])

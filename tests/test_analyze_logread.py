@@ -8,9 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analyze.logread import RawLog, read_raw
 from analyze.synth import episode_record, run_metadata, write_log
-from record.logfile import LogError, read_columns, read_log
+from record.logfile import LogError
+from record.logfile import read_columns_plain as read_columns
+from record.logfile import read_log_plain as read_log
+from record.logread import RawLog, read_raw
 
 
 def _compare(path: Path) -> RawLog:

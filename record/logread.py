@@ -1,12 +1,13 @@
 """Finding SCPS MCAP logs (:func:`find_logs`) and reading them fast and strictly (:func:`read_raw`).
 
-It reads what :func:`record.logfile.read_log` / :func:`record.logfile.read_columns` read — the
-``scps.run`` metadata and the finished episodes' ``Episode`` messages, whose typed ``Column``
-records hold every step — but walks the MCAP records itself over one ``bytes`` buffer instead
-of going through ``mcap.stream_reader`` record objects, which is what makes loading fast
-(step messages are skipped by their length prefix, never parsed).
+This is the reader behind :func:`record.logfile.read_log` and :func:`record.logfile.read_columns`:
+it reads the ``scps.run`` metadata and the finished episodes' ``Episode`` messages, whose typed
+``Column`` records hold every step, walking the MCAP records itself over one ``bytes`` buffer
+instead of going through ``mcap.stream_reader`` record objects, which is what makes loading
+fast (chunks holding only step messages are skipped without decompression, by their message
+indexes). :func:`record.logfile.read_log_plain`, built on the mcap library, is its reference.
 
-It also separates the two ways a file can end early, which ``read_log`` reports alike:
+It separates the two ways a file can end early, which the plain reader reports alike:
 
 * **torn tail** (a writer killed, or still running): the file stops at or inside its last
   record, or has no footer. Every complete record before the tear is used;
