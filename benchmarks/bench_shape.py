@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import brentq
 
 from scps.shaping import METHODS, Branch, ShapeResult, shape
 
@@ -54,6 +55,45 @@ def best_time(run: Callable[[], object], repeats: int) -> float:
         run()
         best = min(best, time.perf_counter() - start)
     return best
+
+
+def numpy_per_state_adaptive(probs: FloatArray, cost: FloatArray, violation: FloatArray,
+                             delta: float = 0.1) -> FloatArray:
+    """Adaptive SCPS written the usual way: numpy arrays per state, brentq on eta = log beta.
+
+    This is the style of a straightforward implementation (the authors' included): each state
+    is filtered, projected and solved with numpy calls on its 5-vector. Semantics as
+    Algorithm 1; tolerance 1e-12 on eta. Returns the (N, K) shaped distributions.
+    """
+    out = np.empty_like(probs)
+    for i in range(len(probs)):
+        p, c, v = probs[i], cost[i], violation[i]
+        allowed = v == 0 if (v == 0).any() else v == v.min()
+        bar = np.where(allowed, p, 0.0)
+        bar = bar / bar.sum()
+        c_allowed = c[allowed]
+        if c_allowed.max() == c_allowed.min():
+            out[i] = bar
+            continue
+        best = allowed & (c == c_allowed.min())
+        proj = np.where(best, bar, 0.0)
+        mass = proj.sum()
+        if -np.log(mass) <= delta:
+            out[i] = proj / mass
+            continue
+        c_hat = np.where(allowed, c, c_allowed.max()) / c_allowed.sum()
+
+        def tilted(eta: float, bar: FloatArray = bar, c_hat: FloatArray = c_hat) -> FloatArray:
+            w = bar * np.exp(-(c_hat - c_hat[bar > 0].min()) / np.exp(eta))  # exponents <= 0
+            return w / w.sum()
+
+        def excess(eta: float, bar: FloatArray = bar) -> float:
+            q = tilted(eta)
+            support = q > 0
+            return float(np.sum(q[support] * np.log(q[support] / bar[support]))) - delta
+
+        out[i] = tilted(brentq(excess, -30.0, 30.0, xtol=1e-12))
+    return out
 
 
 def branch_mix(branch: NDArray[np.int8]) -> str:
@@ -90,7 +130,18 @@ def main(argv: list[str] | None = None) -> None:
           f"{args.repeats})")
     print(f"brentq reference : {reference_rate:12,.0f} states/s  (N={m:,}, best of "
           f"{args.repeats})")
-    print(f"RATIO            : {batched_rate / reference_rate:12,.0f} x")
+    print(f"RATIO            : {batched_rate / reference_rate:12,.0f} x  (vs the plain-Python "
+          "math reference of the tests)")
+    plain = best_time(lambda: numpy_per_state_adaptive(probs[:m], cost[:m], violation[:m]),
+                      args.repeats)
+    plain_rate = m / plain
+    print(f"numpy per state  : {plain_rate:12,.0f} states/s  (N={m:,}, brentq on log beta)")
+    print(f"RATIO            : {batched_rate / plain_rate:12,.0f} x  (vs the numpy per-state "
+          "implementation)")
+    check = run("adaptive")
+    deviation = np.abs(numpy_per_state_adaptive(probs[:m], cost[:m], violation[:m])
+                       - np.asarray(check.probs)[:m]).max()
+    print(f"max |difference| batched vs numpy per state: {deviation:.1e}")
     print("batched throughput per method:")
     for method in METHODS:
         seconds = best_time(functools.partial(run, method), args.repeats)
