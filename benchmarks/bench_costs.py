@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -24,19 +22,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 from costs_reference import realistic_scenes, reference_evaluate  # noqa: E402
+from timing import best_time_s  # noqa: E402  (benchmarks/timing.py)
 
 from scps.costs import evaluate  # noqa: E402
 from scps.profiles import load_profile  # noqa: E402
-
-
-def best_time_s(func: Callable[[], object], repeat: int) -> float:
-    """Best wall-clock time of ``repeat`` calls [s]."""
-    best = float("inf")
-    for _ in range(repeat):
-        start = time.perf_counter()
-        func()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def main() -> None:

@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import functools
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
+from timing import best_time_s  # noqa: E402  (benchmarks/timing.py)
 
 from scps.shaping import METHODS, Branch, ShapeResult, shape
 
@@ -45,16 +44,6 @@ def realistic_inputs(n_states: int, seed: int) -> tuple[FloatArray, FloatArray, 
     violation = (rng.random((n_states, N_ACTIONS)) < 0.1).astype(np.float64)
     violation[rng.random(n_states) < 0.02] += 1.0  # nothing permissible
     return probs, cost, violation
-
-
-def best_time(run: Callable[[], object], repeats: int) -> float:
-    """Smallest wall time of ``repeats`` calls, in seconds."""
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def numpy_per_state_adaptive(probs: FloatArray, cost: FloatArray, violation: FloatArray,
@@ -119,10 +108,10 @@ def main(argv: list[str] | None = None) -> None:
         return shape(probs, cost=cost, violation=violation, method=method)
 
     print(f"adaptive branch mix (delta 0.1): {branch_mix(np.asarray(run('adaptive').branch))}")
-    batched = best_time(lambda: run("adaptive"), args.repeats)
+    batched = best_time_s(lambda: run("adaptive"), args.repeats)
     batched_rate = args.n / batched
     m = args.reference_n
-    reference = best_time(
+    reference = best_time_s(
         lambda: reference_shape(probs[:m], cost[:m], violation[:m], "adaptive"), args.repeats
     )
     reference_rate = m / reference
@@ -132,7 +121,7 @@ def main(argv: list[str] | None = None) -> None:
           f"{args.repeats})")
     print(f"RATIO            : {batched_rate / reference_rate:12,.0f} x  (vs the plain-Python "
           "math reference of the tests)")
-    plain = best_time(lambda: numpy_per_state_adaptive(probs[:m], cost[:m], violation[:m]),
+    plain = best_time_s(lambda: numpy_per_state_adaptive(probs[:m], cost[:m], violation[:m]),
                       args.repeats)
     plain_rate = m / plain
     print(f"numpy per state  : {plain_rate:12,.0f} states/s  (N={m:,}, brentq on log beta)")
@@ -144,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"max |difference| batched vs numpy per state: {deviation:.1e}")
     print("batched throughput per method:")
     for method in METHODS:
-        seconds = best_time(functools.partial(run, method), args.repeats)
+        seconds = best_time_s(functools.partial(run, method), args.repeats)
         print(f"  {method:<12} {args.n / seconds:12,.0f} states/s")
 
 

@@ -191,31 +191,6 @@ class LogWriter:
 
 
 # ----------------------------------------------------------------------------------- reading
-@dataclass
-class LogContents:
-    """What :func:`read_log` found in a file.
-
-    Attributes:
-        path: the file.
-        metadata: the ``scps.run`` record (str -> str).
-        episodes: the decoded ``Episode`` messages, in file order.
-        incomplete_steps: step messages after the last finished episode (a killed writer's
-            unfinished episode): they are not part of any result.
-        truncated: the file ends without a footer (its writer was killed or is still running).
-    """
-
-    path: Path
-    metadata: dict[str, str]
-    episodes: list[Any]
-    incomplete_steps: int
-    truncated: bool
-
-    @property
-    def incomplete_episodes(self) -> int:
-        """1 if a started but unfinished episode was left out, else 0."""
-        return int(self.incomplete_steps > 0)
-
-
 def _records(path: Path) -> Iterator[Any]:
     """Yield the file's records through the plain mcap StreamReader."""
     with path.open("rb") as handle:
@@ -268,7 +243,7 @@ def _scan(path: Path, *, want_steps: bool) -> Iterator[tuple[str, Any]]:
     yield "end", torn
 
 
-def read_log_plain(path: str | Path) -> LogContents:
+def read_log_plain(path: str | Path) -> RawLog:
     """Read a log with the plain mcap library (slow; the reference for :func:`read_log`).
 
     Lenient: any unreadable tail after the metadata counts as truncation (it cannot tell a torn
@@ -294,7 +269,9 @@ def read_log_plain(path: str | Path) -> LogContents:
             pending = 0
         else:
             torn = payload
-    return LogContents(path, metadata, episodes, pending, torn)
+    from record.logread import RawLog
+
+    return RawLog(path, metadata, episodes, pending, torn)
 
 
 def read_log(path: str | Path) -> RawLog:
@@ -325,7 +302,7 @@ def episode_columns(episode: Any) -> dict[str, np.ndarray]:
     return {column.name: decode_column(column) for column in episode.columns}
 
 
-def read_columns_plain(path: str | Path) -> tuple[LogContents, dict[str, np.ndarray]]:
+def read_columns_plain(path: str | Path) -> tuple[RawLog, dict[str, np.ndarray]]:
     """:func:`read_columns` through :func:`read_log_plain` (the slow reference)."""
     contents = read_log_plain(path)
     per_episode = [episode_columns(e) for e in contents.episodes]
