@@ -1,8 +1,13 @@
-"""``scps analyze``: metrics, the paper's tables and figures, and a JSON report from SCPS logs."""
+"""``scps analyze``: metrics, the paper's tables and figures, and a JSON report from SCPS logs.
+
+``PATHS`` are logs, or one results dataset directory (:mod:`analyze.dataset`, written by
+``--export-dataset``), which gives the same outputs without the logs.
+"""
 
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 from typing import Any
@@ -15,7 +20,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``scps analyze``."""
     add = parser.add_argument
     add("paths", nargs="*", type=Path, metavar="PATH",
-        help="log files (*.mcap, *.mcap.partial) or directories searched recursively")
+        help="log files (*.mcap, *.mcap.partial) or directories searched recursively; or one "
+             "results dataset directory (holding manifest.json, see --export-dataset)")
     add("--json", type=Path, metavar="FILE", help="write the JSON report here")
     add("--tables", type=Path, metavar="DIR",
         help="write Tables 2, 3, 5 (Markdown, CSV, LaTeX) and metrics.csv here")
@@ -34,6 +40,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="environment name of the zero-shot runs (Tables 3, 5)")
     add("--resamples", type=int, default=2000, metavar="N", help="bootstrap resamples (2000)")
     add("--seed", type=int, default=0, help="bootstrap seed (0)")
+    add("--export-dataset", type=Path, metavar="DIR",
+        help="also write the compact results dataset of the logs here (steps, episodes, runs "
+             "as Parquet, manifest.json); 'scps analyze DIR' regenerates every output from it")
 
 
 def _warn(message: str) -> None:
@@ -86,17 +95,52 @@ def _write_figures(analysis: Any, args: argparse.Namespace) -> tuple[list[Path],
     return written, skipped
 
 
+def command_line(args: argparse.Namespace) -> str:
+    """The ``scps analyze`` command line of ``args``: as typed when run from the shell, else
+    rebuilt from the options (a caller of ``scps.cli.main(argv)`` in-process)."""
+    if sys.argv[1:2] == ["analyze"]:
+        return shlex.join(["scps", *sys.argv[1:]])
+    words = ["scps", "analyze", *map(str, args.paths)]
+    for name in ("json", "tables", "figures", "profile", "env_in", "env_zero", "resamples",
+                 "seed", "export_dataset"):
+        value = getattr(args, name)
+        if value is not None:
+            words += [f"--{name.replace('_', '-')}", str(value)]
+    words += [f"--{name.replace('_', '-')}" for name in ("paper", "skip_bad")
+              if getattr(args, name)]
+    return shlex.join(words)
+
+
+def _read_logs(args: argparse.Namespace, logs: list[Path], override: Any,
+               shipped: dict[str, Any]) -> Any:
+    """The dataset of the logs; with ``--export-dataset``, the results dataset written too."""
+    from analyze.dataset import common_root, write_dataset
+    from analyze.load import RecostPlan, assemble, read_runs
+
+    export = tuple(shipped.values()) if args.export_dataset else ()
+    plan = RecostPlan(every_run=override, stand_ins=tuple(shipped.values()), export=export)
+    runs, notes = read_runs(logs, skip_bad=args.skip_bad, recost=plan, warn=_warn)
+    if args.export_dataset:
+        write_dataset(args.export_dataset, runs, notes, recost_profiles=export,
+                      root=common_root(args.paths), command=command_line(args))
+    return assemble(runs, plan, notes)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``scps analyze``."""
     import json
 
+    from analyze.dataset_layout import find_dataset
     from record.logread import find_logs
     from scps.errors import ScpsError
     from scps.profiles import load_profile, shipped_profiles
 
     if args.resamples < 100:
         raise ScpsError(f"--resamples must be >= 100, got {args.resamples}")
-    logs = find_logs(args.paths)  # bad paths and options fail before the heavy imports
+    source = find_dataset(args.paths)
+    if source is not None and args.export_dataset:
+        raise ScpsError(f"--export-dataset needs logs: {source} is a results dataset already")
+    logs = find_logs(args.paths) if source is None else []  # fail before the heavy imports
     override = load_profile(args.profile) if args.profile else None
     shipped = {name: load_profile(name) for name in shipped_profiles()}
     if override is not None and shipped.get(override.name, override) != override:
@@ -105,18 +149,24 @@ def run(args: argparse.Namespace) -> int:
 
     from analyze import tables
     from analyze.analysis import Settings, analyse
-    from analyze.load import RecostPlan, load
+    from analyze.dataset import load_dataset, read_manifest
     from analyze.paper import load_paper
     from analyze.report import to_json_dict
 
-    plan = RecostPlan(every_run=override, stand_ins=tuple(shipped.values()))
-    dataset = load(logs, skip_bad=args.skip_bad, recost=plan, warn=_warn)
+    if source is None:
+        dataset = _read_logs(args, logs, override, shipped)
+    else:
+        dataset = load_dataset(source, profile=override)
     analysis = analyse(dataset, Settings(n_resamples=args.resamples, seed=args.seed),
                        recost_profile=override.name if override else None)
     paper = load_paper() if args.paper else None
     print(tables.to_text(tables.overview(analysis)), end="")
     for note in analysis.notes:
         print(f"note: {note}")
+    if source is not None:
+        print(f"note: read from the results dataset {source}, not from logs")
+    if args.export_dataset:
+        print(f"results dataset written to {args.export_dataset}")
     if args.tables:
         paths = _write_tables(analysis, paper, args)
         print(f"{len(paths)} table file(s) written under {args.tables}")
@@ -129,6 +179,11 @@ def run(args: argparse.Namespace) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         report = to_json_dict(analysis, paper, paper_envs={
             args.env_in: tables.IN_DISTRIBUTION, args.env_zero: tables.ZERO_SHOT})
+        if source is not None:
+            manifest = read_manifest(source)
+            report["inputs"]["dataset"] = {"path": str(source), "logs": len(manifest["logs"]),
+                                           "schema_version": manifest["schema_version"],
+                                           "command": manifest["command"]}
         args.json.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n",
                              encoding="utf-8")
         print(f"JSON report written to {args.json}")

@@ -29,6 +29,10 @@ re-costed under other profiles (:func:`record.scenes.recost`). The result,
 :attr:`Dataset.recosted`, is a steps-like frame of *virtual runs*: the recorded run's rows (same
 ``config``) with the cost columns and ``profile`` of the other profile; each virtual run is a
 row of the runs table with ``recosted_from`` (the recorded profile) and ``source_run``.
+
+Loading is two steps, :func:`read_runs` (one :class:`LoadedRun` per file) and :func:`assemble`
+(the frames); :mod:`analyze.dataset` builds the same :class:`LoadedRun` objects from a results
+dataset instead of logs, so both give identical frames.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from record.logfile import ACTION_FIELDS, LogError
+from record.logfile import ACTION_FIELDS, SCALAR_FIELDS, LogError
 from record.logread import RAGGED_COLUMNS, RawLog, find_logs, read_raw
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, NORM_NAMES
 from scps.errors import ScpsError
@@ -64,8 +68,22 @@ STEP_SCALARS: dict[str, str] = {
 }
 COST_COLUMNS: tuple[str, ...] = ("cost_exec", "violation_exec",
                                  *(f"{name}_exec" for name in RULE_NAMES))
+#: dtypes of the step columns derived from the scene and the costs (the scalars keep the log's)
+DERIVED_DTYPES: dict[str, np.dtype] = {"lane": np.dtype(np.int16),
+                                       "lanes_count": np.dtype(np.int16),
+                                       **dict.fromkeys(COST_COLUMNS, np.dtype(np.float64))}
+#: dtype of every step column but the per-action ones
+STEP_DTYPES: dict[str, np.dtype] = {
+    **{frame: np.dtype(SCALAR_FIELDS[log]) for log, frame in STEP_SCALARS.items()},
+    **DERIVED_DTYPES}
 _SCENE_NEEDED = ("scene_count", "scene_ego", "scene_lane", "scene_lanes_count")
-_STRING_CONFIG = ("config", "method", "profile", "env")
+#: configuration columns of every frame: categorical strings, then numbers with their dtype
+STRING_CONFIG: tuple[str, ...] = ("config", "method", "profile", "env")
+NUMERIC_CONFIG: dict[str, np.dtype] = {
+    "delta": np.dtype(np.float64), "beta": np.dtype(np.float64), "dt_s": np.dtype(np.float64),
+    "filter": np.dtype(bool), "experiment": np.dtype(np.int64)}
+#: dtype of the ``run`` column (the row of the runs table)
+RUN_DTYPE = np.dtype(np.int32)
 
 
 # ----------------------------------------------------------------------------- runs
@@ -145,10 +163,13 @@ class RecostPlan:
             in for configurations that were not recorded (the paper's Table 2 re-costs the
             cautious unsupervised and filter-only runs under the efficient profile). Filter-only
             runs only stand in for a profile with the same constraints.
+        export: also re-cost every run under these profiles, for the results dataset
+            (:mod:`analyze.dataset`), without making virtual runs of them.
     """
 
     every_run: Profile | None = None
     stand_ins: tuple[Profile, ...] = ()
+    export: tuple[Profile, ...] = ()
 
     def profiles_for(self, run: RunInfo) -> list[Profile]:
         """The profiles (other than its own) to re-cost ``run`` under."""
@@ -158,11 +179,20 @@ class RecostPlan:
         if run.method in PROFILE_INDEPENDENT:
             chosen += [p for p in self.stand_ins
                        if run.method == "unsupervised" or same_constraints(p, run.profile)]
-        unique: dict[str, Profile] = {}
-        for profile in chosen:
-            if profile != run.profile:
-                unique.setdefault(profile.name, profile)
-        return list(unique.values())
+        return _others(chosen, run)
+
+    def computed_for(self, run: RunInfo) -> list[Profile]:
+        """The profiles to re-cost ``run`` under while loading: :meth:`profiles_for` + export."""
+        return _others([*self.profiles_for(run), *self.export], run)
+
+
+def _others(profiles: Sequence[Profile], run: RunInfo) -> list[Profile]:
+    """``profiles`` without the run's own, the first of each name."""
+    unique: dict[str, Profile] = {}
+    for profile in profiles:
+        if profile != run.profile:
+            unique.setdefault(profile.name, profile)
+    return list(unique.values())
 
 
 def same_constraints(a: Profile, b: Profile) -> bool:
@@ -198,8 +228,9 @@ def step_arrays(columns: dict[str, np.ndarray], *, per_action: bool = False
     rows, action = np.arange(steps), out["action"].astype(np.intp)
     counts = columns["scene_count"].astype(np.int64)
     first_vehicle = np.cumsum(counts) - counts
-    out["lane"] = columns["scene_lane"][first_vehicle + columns["scene_ego"]].astype(np.int16)
-    out["lanes_count"] = columns["scene_lanes_count"].astype(np.int16)
+    out["lane"] = columns["scene_lane"][first_vehicle + columns["scene_ego"]].astype(
+        DERIVED_DTYPES["lane"])
+    out["lanes_count"] = columns["scene_lanes_count"].astype(DERIVED_DTYPES["lanes_count"])
     out.update(executed_costs(columns, rows, action))
     if per_action:
         for name in ACTION_FIELDS:
@@ -280,17 +311,26 @@ class FileState:
 
 
 @dataclass
-class _Loaded:
+class LoadedRun:
+    """One recorded run before assembly (:func:`read_runs`, :func:`assemble`).
+
+    Attributes:
+        info: its metadata.
+        raw: completeness and episode summaries.
+        steps: its step columns (:func:`step_arrays`); empty without a finished episode.
+        recosted: profile name -> COST_COLUMNS of its executed actions under that profile.
+    """
+
     info: RunInfo
     raw: FileState
     steps: dict[str, np.ndarray]
     recosted: dict[str, dict[str, np.ndarray]]
 
 
-def _load_one(path: Path, plan: RecostPlan, per_action: bool) -> _Loaded:
+def _load_one(path: Path, plan: RecostPlan, per_action: bool) -> LoadedRun:
     raw = read_raw(path)
     info = RunInfo.from_metadata(path, raw.metadata)
-    profiles = plan.profiles_for(info)
+    profiles = plan.computed_for(info)
     needed = {*STEP_SCALARS, "cost", "violation", *RULE_NAMES, *_SCENE_NEEDED}
     if per_action:
         needed.update(ACTION_FIELDS)
@@ -299,19 +339,19 @@ def _load_one(path: Path, plan: RecostPlan, per_action: bool) -> _Loaded:
                                        "scene_target_speeds_mps"})
     columns = raw.columns(needed)
     if not columns:
-        return _Loaded(info, FileState.of(raw), {}, {})
+        return LoadedRun(info, FileState.of(raw), {}, {})
     missing = sorted(needed - set(columns) - set(RULE_NAMES))
     if missing:
         raise LogError(f"{path}: SCPS log lacks step column(s) {', '.join(missing)}")
     steps = step_arrays(columns, per_action=per_action)
     recosted = {p.name: recost_arrays(columns, p) for p in profiles}
-    return _Loaded(info, FileState.of(raw), steps, recosted)
+    return LoadedRun(info, FileState.of(raw), steps, recosted)
 
 
 def load(paths: Sequence[str | Path], *, per_action: bool = False, skip_bad: bool = False,
          recost: RecostPlan | None = None,
          warn: Callable[[str], None] | None = None) -> Dataset:
-    """Load logs into a :class:`Dataset`.
+    """Load logs into a :class:`Dataset` (:func:`read_runs`, then :func:`assemble`).
 
     Args:
         paths: files and directories (searched recursively).
@@ -329,6 +369,20 @@ def load(paths: Sequence[str | Path], *, per_action: bool = False, skip_bad: boo
             readable file at all; two files of the same configuration and experiment.
     """
     plan = recost or RecostPlan()
+    loaded, notes = read_runs(paths, per_action=per_action, skip_bad=skip_bad, recost=plan,
+                              warn=warn)
+    return assemble(loaded, plan, notes)
+
+
+def read_runs(paths: Sequence[str | Path], *, per_action: bool = False, skip_bad: bool = False,
+              recost: RecostPlan | None = None, warn: Callable[[str], None] | None = None
+              ) -> tuple[list[LoadedRun], list[str]]:
+    """Read logs into one :class:`LoadedRun` each (arguments and errors as :func:`load`).
+
+    Returns:
+        (the runs in file order, the notes on skipped files and incomplete logs).
+    """
+    plan = recost or RecostPlan()
     notes: list[str] = []
 
     def note(text: str, *, problem: bool = False) -> None:
@@ -336,7 +390,7 @@ def load(paths: Sequence[str | Path], *, per_action: bool = False, skip_bad: boo
         if problem and warn is not None:
             warn(text)
 
-    loaded: list[_Loaded] = []
+    loaded: list[LoadedRun] = []
     bad: list[str] = []
     for path in find_logs(paths):
         try:
@@ -350,10 +404,10 @@ def load(paths: Sequence[str | Path], *, per_action: bool = False, skip_bad: boo
         raise ScpsError("no readable SCPS log: " + "; ".join(bad))
     for item in loaded:
         _note_incomplete(item, note)
-    return _assemble(loaded, plan, notes)
+    return loaded, notes
 
 
-def _note_incomplete(item: _Loaded, note: Callable[[str], None]) -> None:
+def _note_incomplete(item: LoadedRun, note: Callable[[str], None]) -> None:
     raw, planned = item.raw, item.info.planned_episodes
     finished = raw.episodes
     if raw.truncated or raw.incomplete_episodes or finished < planned:
@@ -406,28 +460,41 @@ class _Entry:
 
     config: str
     profile: Profile
-    item: _Loaded
+    item: LoadedRun
     steps: dict[str, np.ndarray]
     source: int | None = None
 
 
-def _assemble(loaded: list[_Loaded], plan: RecostPlan, notes: list[str]) -> Dataset:
+def assemble(loaded: Sequence[LoadedRun], plan: RecostPlan, notes: Sequence[str]) -> Dataset:
+    """The :class:`Dataset` of read runs.
+
+    Args:
+        loaded: the recorded runs, in order (rows of the runs table).
+        plan: the virtual runs to make: each run under the profiles of
+            :meth:`RecostPlan.profiles_for` that it was re-costed under.
+        notes: the dataset's notes.
+
+    Raises:
+        ScpsError: two runs of the same configuration and experiment.
+    """
     ids = config_ids([item.info for item in loaded])
     profiles = {item.info.profile.name: item.info.profile for item in loaded}
     profiles.update({p.name: p for p in (*plan.stand_ins, *filter(None, [plan.every_run]))})
     recorded = [_Entry(config, item.info.profile, item, item.steps)
                 for config, item in zip(ids, loaded, strict=True)]
-    virtual = [_Entry(ids[index], profiles[name], item, {**item.steps, **costs}, index)
-               for index, item in enumerate(loaded) for name, costs in item.recosted.items()]
+    virtual = [_Entry(ids[index], profiles[p.name], item, {**item.steps, **item.recosted[p.name]},
+                      index)
+               for index, item in enumerate(loaded) for p in plan.profiles_for(item.info)
+               if p.name in item.recosted]
     rows = _run_rows(recorded + virtual)
     dtypes = {name: pd.CategoricalDtype(list(dict.fromkeys(row[name] for row in rows)))
-              for name in _STRING_CONFIG}
+              for name in STRING_CONFIG}
     first = len(recorded)
     steps = _frame(rows[:first], 0, dtypes, [e.steps for e in recorded], "step")
     recosted = _frame(rows[first:], first, dtypes, [e.steps for e in virtual], "step")
     episodes = _frame(rows[:first], 0, dtypes, [item.raw.summaries for item in loaded],
                       "episode")
-    return Dataset(steps, episodes, pd.DataFrame(rows), recosted, profiles, notes)
+    return Dataset(steps, episodes, pd.DataFrame(rows), recosted, profiles, list(notes))
 
 
 def _run_rows(entries: list[_Entry]) -> list[dict[str, Any]]:
@@ -460,10 +527,9 @@ def _config_columns(rows: list[dict[str, Any]], first: int,
         code = {value: k for k, value in enumerate(dtype.categories)}
         codes = np.array([code[row[name]] for row in rows], dtype=np.int32)
         out[name] = pd.Categorical.from_codes(codes[run_index], dtype=dtype)
-    for name, dtype in (("delta", np.float64), ("beta", np.float64), ("dt_s", np.float64),
-                        ("filter", bool), ("experiment", np.int64)):
-        out[name] = np.array([row[name] for row in rows], dtype=dtype)[run_index]
-    out["run"] = (run_index + first).astype(np.int32)
+    for name, numeric in NUMERIC_CONFIG.items():
+        out[name] = np.array([row[name] for row in rows], dtype=numeric)[run_index]
+    out["run"] = (run_index + first).astype(RUN_DTYPE)
     return out
 
 
