@@ -38,20 +38,19 @@ def paper_grid(base: RunConfig) -> list[RunConfig]:
     - Table 3, zero-shot, cautious: all six methods;
     - Table 5: the no-filter ablations of the four shaping methods, cautious, both environments;
     - Fig. 3: adaptive, cautious, in-distribution, delta in PAPER_SWEEP_DELTAS.
+
+    Profiles default to cautious (``base.profile`` is not used). Order: Table 2, the sweep, the
+    in-distribution ablation, Table 3, the zero-shot ablation.
     """
-    common = base.with_(delta=0.1, beta=0.1, filter=True)
-    grid: list[RunConfig] = []
-    for env in ("in-distribution", "zero-shot"):
-        grid += [common.with_(env=env, method=m, profile="cautious")
-                 for m in ("unsupervised", "filter")]
-        profiles = ("cautious", "efficient") if env == "in-distribution" else ("cautious",)
-        grid += [common.with_(env=env, method=m, profile=p) for p in profiles
-                 for m in SHAPING_METHODS]
-        grid += [common.with_(env=env, method=m, profile="cautious", filter=False)
-                 for m in SHAPING_METHODS]
-    grid += [common.with_(env="in-distribution", method="adaptive", profile="cautious", delta=d)
-             for d in PAPER_SWEEP_DELTAS if d != 0.1]
-    return grid
+    common = base.with_(delta=0.1, beta=0.1, filter=True, profile="cautious")
+    indist, zero = common.with_(env="in-distribution"), common.with_(env="zero-shot")
+    table2 = [indist.with_(method=m) for m in ("unsupervised", "filter")] + [
+        indist.with_(method=m, profile=p) for p in ("cautious", "efficient") for m in SHAPING_METHODS]
+    sweep = [indist.with_(method="adaptive", delta=d) for d in PAPER_SWEEP_DELTAS if d != 0.1]
+    table3 = [zero.with_(method=m) for m in ("unsupervised", "filter", *SHAPING_METHODS)]
+    ablation = [c.with_(method=m, filter=False) for c in (indist, zero) for m in SHAPING_METHODS]
+    # cheap in-distribution work first, so a partial grid already fills Table 2 and Fig. 3
+    return table2 + sweep + ablation[:4] + table3 + ablation[4:]
 
 
 _FIELD_TYPES = {f.name: f.type for f in fields(RunConfig)}

@@ -267,7 +267,10 @@ def test_episode_seed_scheme() -> None:
 
 
 def test_paper_grid() -> None:
-    grid = paper_grid(RunConfig())
+    grid = paper_grid(RunConfig(profile="efficient", delta=5.0, episodes=7))
+    assert sum(c.profile == "efficient" for c in grid) == 4  # only Table 2's shaping methods
+    assert all(c.episodes == 7 for c in grid)
+    assert grid[0].method == "unsupervised" and grid[0].env == "in-distribution"
     slugs = [c.slug() for c in grid]
     assert len(slugs) == len(set(slugs)) == 30
     sweep = sorted(c.delta for c in grid if c.env == "in-distribution" and c.method == "adaptive"
