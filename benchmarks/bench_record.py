@@ -61,6 +61,8 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--scaling-episodes", type=int, default=30,
+                        help="episodes for the workers comparison (process start-up included)")
     args = parser.parse_args()
     import torch
 
@@ -88,10 +90,11 @@ def main() -> None:
               f"{100 * ((adapt_s / adapt_steps) / (bare_s / bare_steps) - 1):+.1f} %")
         rates = {}
         for workers in (1, 2):
-            tasks = [Task(config.with_(method="adaptive"), 0, Path(tmp) / f"w{workers}.mcap")]
+            scaled = config.with_(method="adaptive", episodes=args.scaling_episodes)
+            tasks = [Task(scaled, 0, Path(tmp) / f"w{workers}.mcap")]
             start = time.perf_counter()
             run_tasks(tasks, workers=workers, progress=False)
-            rates[workers] = args.episodes / (time.perf_counter() - start)
+            rates[workers] = args.scaling_episodes / (time.perf_counter() - start)
             print(f"workers={workers}: {rates[workers]:.2f} episodes/s")
         print(f"scaling 2 workers / 1 worker: {rates[2] / rates[1]:.2f}x")
 
