@@ -1,0 +1,48 @@
+"""The shipped model and fixture log: safe loading, exact Q-values, replayable seed for seed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import NonSeekingReader
+
+from record import schema
+from record.config import DEFAULT_MODEL, REPO_ROOT, RunConfig, Task
+from record.logfile import read_columns, read_log
+from record.policy import load_policy
+from record.verify import verify_log
+
+FIXTURE = REPO_ROOT / "data" / "fixtures" / "in-distribution_adaptive_cautious_3ep.mcap"
+
+
+def test_fixture_is_a_complete_verified_log() -> None:
+    contents = read_log(FIXTURE)
+    assert len(contents.episodes) == 3 and not contents.truncated
+    assert contents.metadata["method"] == "adaptive" and contents.metadata["profile"] == "cautious"
+    assert verify_log(FIXTURE).ok
+
+
+def test_shipped_model_reproduces_the_logged_q_values() -> None:
+    policy = load_policy(DEFAULT_MODEL)
+    contents, columns = read_columns(FIXTURE)
+    assert policy.sha256 == contents.metadata["model_sha256"]
+    assert policy.obs_shape == (5, 5) and policy.n_actions == 5
+    recomputed = np.array([policy.q_values(obs) for obs in columns["observation"]])
+    np.testing.assert_array_equal(recomputed, columns["q_values"])
+
+
+def _step_payloads(path: Path, episode: int) -> list[bytes]:
+    with path.open("rb") as handle:
+        return [m.data for _, c, m in NonSeekingReader(handle).iter_messages(log_time_order=False)
+                if c.topic == schema.STEP_TOPIC
+                and schema.Step.FromString(m.data).episode == episode]
+
+
+def test_rerecording_an_episode_gives_identical_payloads(tmp_path: Path) -> None:
+    """Same model, seed and configuration: byte-identical step messages (episode 0)."""
+    from record.run import run_tasks
+
+    out = tmp_path / "again.mcap"
+    run_tasks([Task(RunConfig(episodes=1), 0, out)], progress=False)
+    assert _step_payloads(out, 0) == _step_payloads(FIXTURE, 0)
