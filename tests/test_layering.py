@@ -1,0 +1,36 @@
+"""Layering: the core imports numpy/scipy only; the log reader needs no simulator or torch."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+HEAVY = ("torch", "highway_env", "gymnasium", "stable_baselines3", "mcap", "rerun", "pandas",
+         "matplotlib")
+
+
+def _imported_after(statement: str) -> set[str]:
+    code = (f"import sys; {statement}; "
+            f"print(','.join(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120).stdout.strip()
+    return set(out.split(",")) - {""}
+
+
+@pytest.mark.parametrize("module", ["scps", "scps.shaping", "scps.costs", "scps.profiles",
+                                    "scps.scene"])
+def test_core_imports_numpy_and_scipy_only(module: str) -> None:
+    assert _imported_after(f"import {module}") == set()
+
+
+def test_log_reader_imports_no_simulator_or_torch() -> None:
+    loaded = _imported_after("import record.logfile, record.logread, record.scenes, "
+                             "record.verify")
+    assert loaded <= {"mcap"}, loaded
+
+
+def test_cli_help_imports_nothing_heavy() -> None:
+    loaded = _imported_after("from scps.cli import build_parser; build_parser()")
+    assert not loaded & {"torch", "highway_env", "stable_baselines3", "rerun"}, loaded
