@@ -248,12 +248,13 @@ def record_task(task: Task) -> TaskSummary:
 
 
 def summary_table(summaries: Sequence[TaskSummary]) -> str:
-    """A plain-text table: per configuration, episodes, collisions/h, cost/h, mean speed."""
+    """A plain-text table per configuration: episodes, steps, collisions per hour, weighted norm
+    cost of the executed actions per hour (in 10², as the paper's tables), mean speed."""
     by_config: dict[str, list[TaskSummary]] = {}
     for summary in summaries:
         by_config.setdefault(summary.task.config.slug(), []).append(summary)
-    header = f"{'configuration':<52} {'episodes':>8} {'steps':>7} {'coll/h':>8} {'cost/h':>9} " \
-             f"{'speed m/s':>9}"
+    header = f"{'configuration':<52} {'episodes':>8} {'steps':>7} {'coll/h':>8} " \
+             f"{'cost 10²/h':>10} {'speed m/s':>9}"
     lines = [header, "-" * len(header)]
     for slug, group in by_config.items():
         done = [s for s in group if not s.skipped]
@@ -265,6 +266,6 @@ def summary_table(summaries: Sequence[TaskSummary]) -> str:
         lines.append(
             f"{slug:<52} {sum(s.episodes for s in done):>8} {steps:>7} "
             f"{sum(s.collisions for s in done) / hours:>8.2f} "
-            f"{sum(s.cost for s in done) / hours:>9.1f} "
+            f"{sum(s.cost for s in done) / hours / 100:>10.2f} "
             f"{sum(s.speed_sum for s in done) / steps:>9.2f}")
     return "\n".join(lines)

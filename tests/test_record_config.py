@@ -80,3 +80,17 @@ def test_slugs_and_layout(tmp_path: Path) -> None:
 def test_config_validation(changes: dict[str, object], message: str) -> None:
     with pytest.raises(ScpsError, match=message):
         RunConfig().with_(**changes).validate()
+
+
+def test_summary_table_rates() -> None:
+    """3600 steps of 1 s with 2 collisions and cost 720: 2/h, 7.20 x 10²/h."""
+    from record.config import Task
+    from record.run import TaskSummary, summary_table
+
+    config = RunConfig()
+    done = TaskSummary(Task(config, 0, Path("a.mcap")), episodes=120, steps=3600, collisions=2,
+                       cost=720.0, speed_sum=3600 * 25.0)
+    skipped = TaskSummary(Task(config.with_(method="fixed"), 0, Path("b.mcap")), skipped=True)
+    lines = summary_table([done, skipped]).splitlines()
+    assert lines[2].split()[1:] == ["120", "3600", "2.00", "7.20", "25.00"]
+    assert "already recorded" in lines[3]
