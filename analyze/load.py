@@ -328,7 +328,7 @@ class LoadedRun:
 
 
 def _load_one(path: Path, plan: RecostPlan, per_action: bool) -> LoadedRun:
-    raw = read_raw(path)
+    raw = read_raw(path, check_data_crc=False)  # chunk CRCs are still checked
     info = RunInfo.from_metadata(path, raw.metadata)
     profiles = plan.computed_for(info)
     needed = {*STEP_SCALARS, "cost", "violation", *RULE_NAMES, *_SCENE_NEEDED}

@@ -4,8 +4,8 @@
    by ``analyze.load.load`` (step DataFrame, episodes, runs) against decoding the same file
    message by message with the plain mcap library plus ``Step.FromString`` (which builds no
    arrays at all), and against ``record.logfile.read_columns``. Also with 51 vehicles
-   (zero-shot-sized scenes), and with the same messages written with each episode's steps and
-   its summary in separate chunks (a possible record/ layout). Best of several repeats.
+   (zero-shot-sized scenes), and on any recorded log given with ``--log``. Best of several
+   repeats.
 2. Grid: the paper's grid (``record.grid.paper_grid``: 30 configurations x 5 experiments x 100
    episodes, ~300k steps, 150 files) synthesised by copying random template episodes under new
    metadata (``analyze.synth.write_raw_log``: LogWriter's record layout, nothing re-encoded),
@@ -101,32 +101,32 @@ def paper_grid_logs(directory: Path, episodes: int, experiments: int) -> tuple[i
                                         env=config.env, experiment=experiment,
                                         episodes=episodes, delta=config.delta,
                                         beta=config.beta, filter=config.filter)
-                write_raw_log(path, metadata, chosen)
+                write_raw_log(path, metadata, chosen, split=True)  # LogWriter's layout
     return files, steps
 
 
-def loading(directory: Path) -> None:
-    """Benchmark 1 (module docstring)."""
+def load_speed(path: Path, label: str) -> None:
+    """Steps/s of analyze.load, read_columns and the plain mcap decoding on one log."""
     from analyze.load import load
     from record.logfile import read_columns
-    from record.logread import read_raw
 
+    steps = len(load([path]).steps)
+    ours = best_of(lambda: load([path]))
+    plain = best_of(lambda: plain_mcap(path))
+    columns = best_of(lambda: read_columns(path))
+    print(f"load, {label}, {steps} steps: analyze.load {steps / ours:,.0f} steps/s; plain mcap "
+          f"+ FromString {steps / plain:,.0f} steps/s (ratio {plain / ours:.2f}x); "
+          f"record.logfile.read_columns {steps / columns:,.0f} steps/s")
+
+
+def loading(directory: Path, logs: list[Path]) -> None:
+    """Benchmark 1 (module docstring), plus any recorded logs given with --log."""
     for vehicles in (21, 51):
         path = template(directory / f"load{vehicles}.mcap", env="in-distribution",
                         vehicles=vehicles, episodes=100, seed=2)
-        steps = len(load([path]).steps)
-        ours = best_of(lambda p=path: load([p]))
-        plain = best_of(lambda p=path: plain_mcap(p))
-        columns = best_of(lambda p=path: read_columns(p))
-        split = directory / f"load{vehicles}-split.mcap"
-        write_raw_log(split, read_raw(path).metadata, raw_episodes(path), split=True)
-        assert len(load([split]).steps) == steps
-        separate = best_of(lambda p=split: load([p]))
-        print(f"load, {vehicles} vehicles, {steps} steps: analyze.load {steps / ours:,.0f} "
-              f"steps/s; plain mcap + FromString {steps / plain:,.0f} steps/s "
-              f"(ratio {plain / ours:.2f}x); record.logfile.read_columns "
-              f"{steps / columns:,.0f} steps/s; analyze.load with steps and episode summaries "
-              f"in separate chunks {steps / separate:,.0f} steps/s")
+        load_speed(path, f"synthetic, {vehicles} vehicles")
+    for path in logs:
+        load_speed(path, f"recorded {path.name}")
 
 
 def grid(directory: Path, episodes: int, experiments: int) -> None:
@@ -195,11 +195,13 @@ def main() -> None:
     parser.add_argument("--dir", type=Path, default=None, help="keep the synthetic logs here")
     parser.add_argument("--episodes", type=int, default=100, help="episodes per file (100)")
     parser.add_argument("--experiments", type=int, default=5, help="experiments (5)")
+    parser.add_argument("--log", type=Path, action="append", default=[],
+                        help="also measure loading on this recorded log (repeatable)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         directory = args.dir or Path(scratch)
         directory.mkdir(parents=True, exist_ok=True)
-        loading(directory)
+        loading(directory, args.log)
         grid(directory, args.episodes, args.experiments)
 
 

@@ -298,7 +298,7 @@ def _message_index(buf: bytes, body: int, end: int) -> tuple[int, tuple[int, int
     return channel, (body + 6, size // 16)
 
 
-def _scan(buf: bytes, scanner: _Scanner) -> bool:
+def _scan(buf: bytes, scanner: _Scanner, check_data_crc: bool = True) -> bool:
     """Walk the top-level records; return True if the file is torn (no valid footer).
 
     A chunk is handled once the MessageIndex records after it have been read (or when the next
@@ -342,7 +342,7 @@ def _scan(buf: bytes, scanner: _Scanner) -> bool:
             chunk, index = (body, end), {}
         elif opcode == _DATA_END:
             (crc,) = _U32.unpack_from(buf, body)
-            if crc and zlib.crc32(memoryview(buf)[:offset]) != crc:
+            if check_data_crc and crc and zlib.crc32(memoryview(buf)[:offset]) != crc:
                 raise _CorruptError("data section CRC mismatch")
         elif opcode == _FOOTER:
             return buf[end:end + len(MAGIC)] != MAGIC
@@ -351,11 +351,15 @@ def _scan(buf: bytes, scanner: _Scanner) -> bool:
         offset = end
 
 
-def read_raw(path: str | Path) -> RawLog:
+def read_raw(path: str | Path, *, check_data_crc: bool = True) -> RawLog:
     """Read one SCPS log: metadata, finished episodes, what was left out.
 
     Args:
         path: an ``.mcap`` (or ``.mcap.partial``) file written by ``record.logfile.LogWriter``.
+        check_data_crc: verify the data-section CRC of a complete file (it covers every byte,
+            the step chunks that are otherwise skipped and the metadata record included).
+            Chunk CRCs of every chunk that is read are always verified; bulk analysis turns this
+            off to skip hashing the step chunks (about 1.4 us per step).
 
     Returns:
         The :class:`RawLog`.
@@ -372,7 +376,7 @@ def read_raw(path: str | Path) -> RawLog:
         raise LogError(f"{path}: not a readable MCAP file (no MCAP magic)")
     scanner = _Scanner(path)
     try:
-        truncated = _scan(buf, scanner)
+        truncated = _scan(buf, scanner, check_data_crc)
     except _TornError:
         truncated = True
     except (_CorruptError, struct.error, UnicodeDecodeError, ValueError) as err:
