@@ -238,7 +238,7 @@ def _record_one(summary: TaskSummary, model_sha256: str, results: Iterable[Episo
             log.write_episode(record)
             summary.add(record)
             bar.update(1)
-            bar.set_postfix_str(task.config.slug()[:40])
+            bar.set_postfix_str(f"{task.config.slug()} exp{task.experiment}")
         log.mark_complete()
 
 
