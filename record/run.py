@@ -84,8 +84,26 @@ def run_metadata(task: Task, model_sha256: str) -> dict[str, str]:
 
 
 # ------------------------------------------------------------------------------ resume
-def task_status(task: Task) -> str:
+def _same_configuration(metadata: dict[str, str], task: Task, model_sha256: str) -> bool:
+    """The log records ``task``: same configuration (the model by content, not by path)."""
+    try:
+        recorded = json.loads(metadata.get("config", ""))
+    except json.JSONDecodeError:
+        return False
+    wanted = json.loads(task.config.to_json())
+    recorded.pop("model", None)
+    wanted.pop("model", None)
+    return (recorded == wanted and metadata.get("experiment") == str(task.experiment)
+            and metadata.get("model_sha256") == model_sha256)
+
+
+def task_status(task: Task, model_sha256: str) -> str:
     """``done`` (a complete log of this configuration exists) or ``todo``.
+
+    Args:
+        task: the task.
+        model_sha256: sha256 of the task's model file; a log of the same model under another
+            path counts as the same configuration.
 
     Raises:
         ScpsError: the output exists but is not an SCPS log, or records another configuration.
@@ -97,9 +115,7 @@ def task_status(task: Task) -> str:
     except LogError as err:
         raise ScpsError(f"output {task.path} exists and is not a usable SCPS log ({err}); "
                         "refusing to overwrite it") from None
-    recorded = contents.metadata.get("config")
-    if recorded != task.config.to_json() or contents.metadata.get("experiment") != str(
-            task.experiment):
+    if not _same_configuration(contents.metadata, task, model_sha256):
         raise ScpsError(f"output {task.path} holds another configuration; "
                         "choose another --out or remove it")
     if len(contents.episodes) != task.config.episodes or contents.truncated:
@@ -209,7 +225,8 @@ def run_tasks(tasks: Sequence[Task], *, workers: int = 1, progress: bool = True)
     from tqdm import tqdm
 
     hashes = validate_tasks(tasks)
-    summaries = [TaskSummary(t, skipped=task_status(t) == "done") for t in tasks]
+    summaries = [TaskSummary(t, skipped=task_status(t, hashes[t.config.model]) == "done")
+                 for t in tasks]
     pending = [s for s in summaries if not s.skipped]
     jobs = [(s.task, e) for s in pending for e in range(s.task.config.episodes)]
     bar = tqdm(total=len(jobs), unit="episode", desc="record", disable=not progress,

@@ -17,6 +17,7 @@ from record.logfile import ACTION_FIELDS, SCALAR_FIELDS, iter_steps, read_column
 from record.rollout import softmax
 from record.run import run_tasks
 from record.verify import verify_log
+from scps.errors import ScpsError
 from scps.shaping import shape
 
 REQUIRED_STEP_FIELDS = (
@@ -307,3 +308,18 @@ def test_plain_mcap_protobuf_decoder(recorded_log: Path) -> None:
         actions = [m.action for _, _, _, m in reader.iter_decoded_messages(
             topics=[schema.STEP_TOPIC])]
     assert actions == columns["action"].tolist()
+
+
+def test_resume_recognises_the_same_model_under_another_path(tiny_model: Path, short_env: Path,
+                                                             tmp_path: Path) -> None:
+    import shutil
+
+    copy = tmp_path / "elsewhere" / "model.zip"
+    copy.parent.mkdir()
+    shutil.copy(tiny_model, copy)
+    path = tmp_path / "log.mcap"
+    config = RunConfig(env=str(short_env), model=tiny_model, episodes=1)
+    run_tasks([Task(config, 0, path)], progress=False)
+    assert run_tasks([Task(config.with_(model=copy), 0, path)], progress=False)[0].skipped
+    with pytest.raises(ScpsError, match="another configuration"):
+        run_tasks([Task(config.with_(method="fixed"), 0, path)], progress=False)
