@@ -56,6 +56,7 @@ from analyze.load import (
     RunInfo,
     assemble,
 )
+from record.hashing import sha256_file as file_sha256
 from record.logread import SUMMARY_FIELDS
 from scps.costs import NORM_NAMES
 from scps.errors import ScpsError, read_user_file
@@ -123,15 +124,6 @@ def common_root(paths: Sequence[str | os.PathLike[str]]) -> Path:
         return Path(os.path.commonpath(dirs))
     except ValueError:  # relative and absolute paths mixed
         return Path(os.path.commonpath([d.resolve() for d in dirs]))
-
-
-def file_sha256(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _array(values: Any, kind: pa.DataType) -> pa.Array:

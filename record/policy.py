@@ -11,7 +11,6 @@ other than flatten, or image normalisation is refused with a clear error.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import zipfile
@@ -21,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from record.hashing import sha256_file
 from scps.errors import ScpsError
 
 _PREFIX = "q_net.q_net."
@@ -28,15 +28,6 @@ _PREFIX = "q_net.q_net."
 
 class ModelError(ScpsError):
     """A model file that is missing, corrupt or not a supported SB3 DQN."""
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _read_zip(path: Path) -> tuple[dict[str, Any], bytes]:
