@@ -16,12 +16,16 @@ HELP = "analyse SCPS logs: per-configuration metrics, the paper's tables and fig
 TABLE_FORMATS = {"markdown": "md", "csv": "csv", "latex": "tex"}
 
 
+DEFAULT_LOGS = Path("runs/record")
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``scps analyze``."""
     add = parser.add_argument
     add("paths", nargs="*", type=Path, metavar="PATH",
         help="log files (*.mcap, *.mcap.partial) or directories searched recursively; or one "
-             "results dataset directory (holding manifest.json, see --export-dataset)")
+             "results dataset directory (holding manifest.json, see --export-dataset); default "
+             "runs/record, where 'scps record' writes")
     add("--json", type=Path, metavar="FILE", help="write the JSON report here")
     add("--tables", type=Path, metavar="DIR",
         help="write Tables 2, 3, 5 (Markdown, CSV, LaTeX) and metrics.csv here")
@@ -137,6 +141,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.resamples < 100:
         raise ScpsError(f"--resamples must be >= 100, got {args.resamples}")
+    if not args.paths:
+        if not DEFAULT_LOGS.is_dir():
+            raise ScpsError(f"no log paths given, and {DEFAULT_LOGS} (where 'scps record' writes) "
+                            "does not exist")
+        args.paths = [DEFAULT_LOGS]
     source = find_dataset(args.paths)
     if source is not None and args.export_dataset:
         raise ScpsError(f"--export-dataset needs logs: {source} is a results dataset already")

@@ -50,3 +50,20 @@ def test_profiles_check(tmp_path: Path) -> None:
     assert str(bad) in result.stderr and "lane_preference" in result.stderr and "up" in result.stderr
     assert "Traceback" not in result.stderr
     assert scps("profiles", "check").returncode == 2
+
+
+def test_analyze_defaults_to_the_record_output(tmp_path: Path, recorded_log: Path) -> None:
+    import shutil
+
+    def analyze() -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "scps.cli", "analyze"], capture_output=True,
+                              text=True, timeout=300, cwd=tmp_path)
+
+    missing = analyze()
+    assert missing.returncode == 2 and "runs/record" in missing.stderr
+    target = tmp_path / "runs" / "record" / "cfg" / "exp0.mcap"
+    target.parent.mkdir(parents=True)
+    shutil.copy(recorded_log, target)
+    found = analyze()
+    assert found.returncode == 0, found.stderr
+    assert "adaptive" in found.stdout
