@@ -20,6 +20,10 @@ def run(args: argparse.Namespace) -> int:
     failed = 0
     for path in args.files:
         report = verify_log(path)
+        if report.truncated or report.episodes < report.planned_episodes:
+            print(f"{path}: note: {'truncated log, ' if report.truncated else ''}"
+                  f"{report.episodes} of {report.planned_episodes} planned episodes finished; "
+                  "only those are checked")
         if report.ok:
             print(f"{path}: OK ({report.steps} steps: costs, constraints, norms, TTC, "
                   "filtered and shaped distributions recomputed identically)")

@@ -31,6 +31,9 @@ class VerifyReport:
 
     path: Path
     steps: int = 0
+    episodes: int = 0
+    planned_episodes: int = 0
+    truncated: bool = False
     mismatches: dict[str, int] = field(default_factory=dict)
     first: dict[str, tuple[int, int]] = field(default_factory=dict)
 
@@ -57,7 +60,10 @@ def verify_log(path: str | Path) -> VerifyReport:
     """Recompute costs (from the logged scenes and profile) and shaping (from the logged base
     distribution) for every finished step and compare them with what was logged."""
     contents, columns = read_columns(path)
-    report = VerifyReport(Path(path), steps=len(columns.get("step", ())))
+    report = VerifyReport(Path(path), steps=len(columns.get("step", ())),
+                          episodes=len(contents.episodes),
+                          planned_episodes=int(contents.metadata.get("episodes", "0") or 0),
+                          truncated=contents.truncated)
     if not report.steps:
         return report
     meta = run_config(contents.metadata)

@@ -323,3 +323,14 @@ def test_resume_recognises_the_same_model_under_another_path(tiny_model: Path, s
     assert run_tasks([Task(config.with_(model=copy), 0, path)], progress=False)[0].skipped
     with pytest.raises(ScpsError, match="another configuration"):
         run_tasks([Task(config.with_(method="fixed"), 0, path)], progress=False)
+
+
+def test_verify_says_when_a_log_is_truncated(recorded_log: Path, tmp_path: Path) -> None:
+    data = recorded_log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    finished = len(read_log(cut).episodes)
+    assert 0 < finished < 3
+    result = run_cli("verify", str(cut))
+    assert result.returncode == 0
+    assert f"truncated log, {finished} of 3 planned episodes finished" in result.stdout
