@@ -49,6 +49,7 @@ import pandas as pd
 
 from record.logfile import ACTION_FIELDS, SCALAR_FIELDS, LogError
 from record.logread import RAGGED_COLUMNS, RawLog, find_logs, read_raw
+from record.scenes import ego_lanes
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, NORM_NAMES
 from scps.errors import ScpsError
 from scps.profiles import Profile, parse_profile
@@ -76,7 +77,9 @@ DERIVED_DTYPES: dict[str, np.dtype] = {"lane": np.dtype(np.int16),
 STEP_DTYPES: dict[str, np.dtype] = {
     **{frame: np.dtype(SCALAR_FIELDS[log]) for log, frame in STEP_SCALARS.items()},
     **DERIVED_DTYPES}
-_SCENE_NEEDED = ("scene_count", "scene_ego", "scene_lane", "scene_lanes_count")
+_SCENE_NEEDED = ("scene_lanes_count",)
+#: the ego's lane: logged as ``ego_lane``; older logs derive it from these scene columns
+_EGO_LANE_SOURCES = ("ego_lane", "scene_count", "scene_ego", "scene_lane")
 #: configuration columns of every frame: categorical strings, then numbers with their dtype
 STRING_CONFIG: tuple[str, ...] = ("config", "method", "profile", "env")
 NUMERIC_CONFIG: dict[str, np.dtype] = {
@@ -216,8 +219,9 @@ def step_arrays(columns: dict[str, np.ndarray], *, per_action: bool = False
     """The per-step columns of one run (module docstring) from its log columns.
 
     Args:
-        columns: log columns of N steps (``record.logfile.read_columns`` layout); the scene
-            columns ``scene_count``, ``scene_ego``, ``scene_lane``, ``scene_lanes_count`` are used.
+        columns: log columns of N steps (``record.logfile.read_columns`` layout); the ego lane
+            is ``ego_lane`` (or, in older logs, derived from the scene columns) and
+            ``scene_lanes_count`` gives the lane count.
         per_action: also spread every (N, 5) per-action field into ``<field>_<ACTION>``.
 
     Returns:
@@ -226,10 +230,8 @@ def step_arrays(columns: dict[str, np.ndarray], *, per_action: bool = False
     out = {frame: columns[log] for log, frame in STEP_SCALARS.items()}
     steps = len(out["step"])
     rows, action = np.arange(steps), out["action"].astype(np.intp)
-    counts = columns["scene_count"].astype(np.int64)
-    first_vehicle = np.cumsum(counts) - counts
-    out["lane"] = columns["scene_lane"][first_vehicle + columns["scene_ego"]].astype(
-        DERIVED_DTYPES["lane"])
+    lanes = columns["ego_lane"] if "ego_lane" in columns else ego_lanes(columns)
+    out["lane"] = lanes.astype(DERIVED_DTYPES["lane"])
     out["lanes_count"] = columns["scene_lanes_count"].astype(DERIVED_DTYPES["lanes_count"])
     out.update(executed_costs(columns, rows, action))
     if per_action:
@@ -328,16 +330,19 @@ class LoadedRun:
 
 
 def _load_one(path: Path, plan: RecostPlan, per_action: bool) -> LoadedRun:
-    raw = read_raw(path, check_data_crc=False)  # chunk CRCs are still checked
+    # scenes are read only to re-cost; the data-section CRC still covers their chunks
+    raw = read_raw(path, scenes=False)
     info = RunInfo.from_metadata(path, raw.metadata)
     profiles = plan.computed_for(info)
+    if profiles:
+        raw = read_raw(path)
     needed = {*STEP_SCALARS, "cost", "violation", *RULE_NAMES, *_SCENE_NEEDED}
     if per_action:
         needed.update(ACTION_FIELDS)
     if profiles:
         needed.update(RAGGED_COLUMNS, {"scene_lane_width_m", "scene_vehicle_length_m",
                                        "scene_target_speeds_mps"})
-    columns = raw.columns(needed)
+    columns = raw.columns(needed | set(_EGO_LANE_SOURCES))
     if not columns:
         return LoadedRun(info, FileState.of(raw), {}, {})
     missing = sorted(needed - set(columns) - set(RULE_NAMES))

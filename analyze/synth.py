@@ -23,7 +23,7 @@ import numpy.typing as npt
 
 from record import schema
 from record.logfile import ACTION_FIELDS, SCALAR_FIELDS, EpisodeRecord, LogWriter
-from record.scenes import scenes_from_columns
+from record.scenes import ego_lanes, scenes_from_columns
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, CostBreakdown, evaluate, front_ttc_s
 from scps.profiles import Profile, load_profile, profile_to_toml
 
@@ -126,7 +126,7 @@ def _assemble(episode: int, seed: int, scene: dict[str, np.ndarray], costs: Cost
         "kl": np.zeros(steps), "branch": np.zeros(steps, dtype=np.int8), "action": action,
         "reward": np.where(last & crashed, -1.0, 0.4 * np.clip((speed - 20.0) / 10.0, 0, 1)),
         "speed": speed, "crashed": last & crashed,
-        "ttc_front": front_ttc_s(scenes_from_columns(scene)),
+        "ttc_front": front_ttc_s(scenes_from_columns(scene)), "ego_lane": ego_lanes(scene),
         "seed": np.full(steps, seed, dtype=np.uint64), "truncated": last & (not crashed),
         **probs, "violation": costs.violation, "cost": costs.cost,
         **costs.norms,
@@ -315,29 +315,37 @@ def write_grid(directory: Path, configs: Iterable[Any], *, experiments: int = 2,
     return paths
 
 
-def raw_episodes(path: Path) -> list[tuple[list[bytes], bytes]]:
-    """The (step payloads, episode payload) of every episode of a log, in order."""
+#: one episode's raw payloads: step messages, its SceneColumns message (None in older logs),
+#: its Episode message
+RawEpisode = tuple[list[bytes], bytes | None, bytes]
+
+
+def raw_episodes(path: Path) -> list[RawEpisode]:
+    """The raw payloads of every episode of a log, in order."""
     from mcap.reader import make_reader
 
-    episodes: list[tuple[list[bytes], bytes]] = []
+    episodes: list[RawEpisode] = []
     steps: list[bytes] = []
+    scene: bytes | None = None
     with path.open("rb") as handle:
         for _, channel, message in make_reader(handle).iter_messages():
             if channel.topic == schema.STEP_TOPIC:
                 steps.append(message.data)
+            elif channel.topic == schema.SCENE_TOPIC:
+                scene = message.data
             else:
-                episodes.append((steps, message.data))
-                steps = []
+                episodes.append((steps, scene, message.data))
+                steps, scene = [], None
     return episodes
 
 
-def write_raw_log(path: Path, metadata: Mapping[str, str],
-                  episodes: Sequence[tuple[list[bytes], bytes]], *, split: bool = False) -> None:
-    """Write ``episodes`` (raw payloads, :func:`raw_episodes`) with LogWriter's record layout
-    under new metadata (fast: nothing is re-encoded).
+def write_raw_log(path: Path, metadata: Mapping[str, str], episodes: Sequence[RawEpisode], *,
+                  split: bool = True) -> None:
+    """Write ``episodes`` (raw payloads, :func:`raw_episodes`) under new metadata with
+    LogWriter's record layout (fast: nothing is re-encoded).
 
-    With ``split``, each episode's steps and its summary go into two separate chunks (a layout
-    record/logfile.py could adopt: a reader then skips the step chunks without decompressing).
+    With ``split`` (LogWriter's layout) each episode's steps, scene columns and summary go into
+    separate chunks; without, into one chunk (the layout of the first logs, still readable).
     """
     from mcap.writer import CompressionType, Writer
 
@@ -346,7 +354,8 @@ def write_raw_log(path: Path, metadata: Mapping[str, str],
         writer = Writer(stream, chunk_size=64 * 1024 * 1024, compression=CompressionType.ZSTD)
         writer.start(profile="scps", library="scps-synth")
         channels = {}
-        for topic, message in ((schema.STEP_TOPIC, "Step"), (schema.EPISODE_TOPIC, "Episode")):
+        for topic, message in ((schema.STEP_TOPIC, "Step"), (schema.SCENE_TOPIC, "SceneColumns"),
+                               (schema.EPISODE_TOPIC, "Episode")):
             schema_id = writer.register_schema(name=f"{schema.PACKAGE}.{message}",
                                                encoding="protobuf",
                                                data=schema.file_descriptor_set(message))
@@ -356,11 +365,16 @@ def write_raw_log(path: Path, metadata: Mapping[str, str],
                             {"schema_version": str(schema.SCHEMA_VERSION), **metadata})
         writer.flush()
         time_ns = 0
-        for sequence, (steps, episode) in enumerate(episodes):
+        for sequence, (steps, scene, episode) in enumerate(episodes):
             for step in steps:
                 writer.add_message(channels[schema.STEP_TOPIC], log_time=time_ns, data=step,
                                    publish_time=time_ns)
                 time_ns += 1_000_000_000
+            if scene is not None:
+                if split:
+                    writer.flush()
+                writer.add_message(channels[schema.SCENE_TOPIC], log_time=time_ns, data=scene,
+                                   publish_time=time_ns, sequence=sequence)
             if split:
                 writer.flush()
             writer.add_message(channels[schema.EPISODE_TOPIC], log_time=time_ns, data=episode,

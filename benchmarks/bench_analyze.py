@@ -93,7 +93,7 @@ def paper_grid_logs(directory: Path, episodes: int, experiments: int) -> tuple[i
         for experiment in range(experiments):
             picks = rng.choice(len(pools[config.env]), size=episodes)
             chosen = [pools[config.env][i] for i in picks]
-            steps += sum(len(s) for s, _ in chosen)
+            steps += sum(len(s) for s, _, _ in chosen)
             files += 1
             path = task_path(directory / "grid", config, experiment)
             if not path.exists():
@@ -101,7 +101,7 @@ def paper_grid_logs(directory: Path, episodes: int, experiments: int) -> tuple[i
                                         env=config.env, experiment=experiment,
                                         episodes=episodes, delta=config.delta,
                                         beta=config.beta, filter=config.filter)
-                write_raw_log(path, metadata, chosen, split=True)  # LogWriter's layout
+                write_raw_log(path, metadata, chosen)
     return files, steps
 
 

@@ -39,7 +39,7 @@ SCALAR_FIELDS: dict[str, str] = {
     "episode": "<u4", "step": "<u4", "is_first": "|b1", "is_last": "|b1", "is_terminal": "|b1",
     "sim_time_s": "<f8", "beta": "<f8", "kl": "<f8", "branch": "<i1", "action": "<u4",
     "reward": "<f8", "speed": "<f8", "crashed": "|b1", "ttc_front": "<f8", "seed": "<u8",
-    "truncated": "|b1",
+    "truncated": "|b1", "ego_lane": "<i4",
 }
 #: per-step per-action fields of Step, (T, K) float64 columns
 ACTION_FIELDS: tuple[str, ...] = (
@@ -51,6 +51,8 @@ SCENE_VEHICLE_FIELDS: dict[str, str] = {
     "x_m": "<f8", "y_m": "<f8", "vx_mps": "<f8", "speed_mps": "<f8", "heading_rad": "<f8",
     "lane": "<i4", "target_lane": "<i4",
 }
+#: the ragged scene columns, stored in the episode's SceneColumns message (not in Episode)
+RAGGED_COLUMN_NAMES: frozenset[str] = frozenset(f"scene_{name}" for name in SCENE_VEHICLE_FIELDS)
 #: scene fields per step
 SCENE_STEP_FIELDS: dict[str, str] = {
     "ego": "<u4", "lanes_count": "<u4", "lane_width_m": "<f8", "vehicle_length_m": "<f8",
@@ -143,7 +145,8 @@ class LogWriter:
                               compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._writer.start(profile="scps", library=f"scps-log v{schema.SCHEMA_VERSION}")
         self._channels = {}
-        for topic, message in ((schema.STEP_TOPIC, "Step"), (schema.EPISODE_TOPIC, "Episode")):
+        for topic, message in ((schema.STEP_TOPIC, "Step"), (schema.SCENE_TOPIC, "SceneColumns"),
+                               (schema.EPISODE_TOPIC, "Episode")):
             schema_id = self._writer.register_schema(
                 name=f"{schema.PACKAGE}.{message}", encoding="protobuf",
                 data=schema.file_descriptor_set(message))
@@ -155,11 +158,13 @@ class LogWriter:
         return self
 
     def write_episode(self, record: EpisodeRecord) -> None:
-        """Append one finished episode and flush it to disk.
+        """Append one finished episode and flush it to disk, as three chunks.
 
-        The step messages form one chunk and the episode message (summary and step columns) the
-        next, so fast readers skip the step chunks without decompressing them; an episode whose
-        episode message is missing (a kill between the two) reads as incomplete.
+        First the step messages, then a ``SceneColumns`` message (the ragged per-vehicle scene
+        columns), then the ``Episode`` message (summary and every other step column), which
+        marks the episode complete. Fast readers skip the step chunks without decompressing
+        them, and the scene chunks unless they need scenes; an episode whose episode message is
+        missing (a kill in between) reads as incomplete.
         """
         last_ns = self._time_ns
         for sequence, message in enumerate(_step_messages(record.columns)):
@@ -167,16 +172,25 @@ class LogWriter:
             self._writer.add_message(self._channels[schema.STEP_TOPIC], log_time=last_ns,
                                      data=message.SerializeToString(), publish_time=last_ns,
                                      sequence=sequence)
-        self._writer.flush()  # the steps' chunk; the episode message gets a chunk of its own
-        episode = schema.Episode(
-            **record.summary,
-            columns=[encode_column(name, values) for name, values in record.columns.items()])
-        self._writer.add_message(self._channels[schema.EPISODE_TOPIC], log_time=last_ns,
-                                 data=episode.SerializeToString(), publish_time=last_ns,
-                                 sequence=int(record.summary["episode"]))
+        self._writer.flush()
+        number = int(record.summary["episode"])
+        scene = schema.SceneColumns(episode=number, columns=[
+            encode_column(name, values) for name, values in record.columns.items()
+            if name in RAGGED_COLUMN_NAMES])
+        self._add(schema.SCENE_TOPIC, scene, last_ns, number)
+        self._writer.flush()
+        episode = schema.Episode(**record.summary, columns=[
+            encode_column(name, values) for name, values in record.columns.items()
+            if name not in RAGGED_COLUMN_NAMES])
+        self._add(schema.EPISODE_TOPIC, episode, last_ns, number)
         self._time_ns = last_ns + self._dt_ns
         self._writer.flush()
         self._stream.flush()
+
+    def _add(self, topic: str, message: Any, time_ns: int, sequence: int) -> None:
+        self._writer.add_message(self._channels[topic], log_time=time_ns,
+                                 data=message.SerializeToString(), publish_time=time_ns,
+                                 sequence=sequence)
 
     def mark_complete(self) -> None:
         """Declare every planned episode written; the file is renamed on exit."""
@@ -209,7 +223,7 @@ def _check_metadata(path: Path, meta: Metadata | None) -> dict[str, str]:
 
 
 def _scan(path: Path, *, want_steps: bool) -> Iterator[tuple[str, Any]]:
-    """Yield ("meta", dict) first, then ("step", bytes) / ("episode", bytes), then ("end", torn)."""
+    """Yield ("meta", dict) first, then ("step" | "scene" | "episode", bytes), then ("end", torn)."""
     channels: dict[int, str] = {}
     meta_sent = False
     torn = False
@@ -227,8 +241,12 @@ def _scan(path: Path, *, want_steps: bool) -> Iterator[tuple[str, Any]]:
                 if not meta_sent:
                     yield "meta", _check_metadata(path, None)
                 topic = channels.get(record.channel_id)
-                if topic == schema.EPISODE_TOPIC or (want_steps and topic == schema.STEP_TOPIC):
-                    yield ("episode" if topic == schema.EPISODE_TOPIC else "step"), record.data
+                if topic == schema.EPISODE_TOPIC:
+                    yield "episode", record.data
+                elif topic == schema.SCENE_TOPIC:
+                    yield "scene", record.data
+                elif want_steps and topic == schema.STEP_TOPIC:
+                    yield "step", record.data
                 elif topic == schema.STEP_TOPIC:
                     yield "step", b""
     except LogError:
@@ -257,6 +275,8 @@ def read_log_plain(path: str | Path) -> RawLog:
         raise LogError(f"{path}: no such log file")
     metadata: dict[str, str] = {}
     episodes: list[Any] = []
+    scenes: list[Any] = []
+    scene: Any = None
     pending = 0
     torn = False
     for kind, payload in _scan(path, want_steps=False):
@@ -264,14 +284,18 @@ def read_log_plain(path: str | Path) -> RawLog:
             metadata = payload
         elif kind == "step":
             pending += 1
+        elif kind == "scene":
+            scene = schema.SceneColumns.FromString(payload)
         elif kind == "episode":
             episodes.append(schema.Episode.FromString(payload))
-            pending = 0
+            scenes.append(scene if scene is not None and scene.episode == episodes[-1].episode
+                          else None)
+            pending, scene = 0, None
         else:
             torn = payload
     from record.logread import RawLog
 
-    return RawLog(path, metadata, episodes, pending, torn)
+    return RawLog(path, metadata, episodes, pending, torn, scenes)
 
 
 def read_log(path: str | Path) -> RawLog:
@@ -297,15 +321,27 @@ def read_columns(path: str | Path) -> tuple[RawLog, dict[str, np.ndarray]]:
     return contents, contents.columns()
 
 
-def episode_columns(episode: Any) -> dict[str, np.ndarray]:
-    """The step columns of one decoded Episode message."""
-    return {column.name: decode_column(column) for column in episode.columns}
+def episode_columns(episode: Any, scene: Any = None) -> dict[str, np.ndarray]:
+    """The step columns of one decoded Episode message (and its SceneColumns message)."""
+    columns = list(episode.columns) + (list(scene.columns) if scene is not None else [])
+    return {column.name: decode_column(column) for column in columns}
+
+
+def episode_records(path: str | Path) -> list[EpisodeRecord]:
+    """Every finished episode of a log as the EpisodeRecord it was written from."""
+    from record.logread import SUMMARY_FIELDS
+
+    contents = read_log(path)
+    return [EpisodeRecord({k: np.array(v) for k, v in episode_columns(e, s).items()},
+                          {f: getattr(e, f) for f in SUMMARY_FIELDS})
+            for e, s in zip(contents.episodes, contents.scene_messages(), strict=True)]
 
 
 def read_columns_plain(path: str | Path) -> tuple[RawLog, dict[str, np.ndarray]]:
     """:func:`read_columns` through :func:`read_log_plain` (the slow reference)."""
     contents = read_log_plain(path)
-    per_episode = [episode_columns(e) for e in contents.episodes]
+    per_episode = [episode_columns(e, s)
+                   for e, s in zip(contents.episodes, contents.scene_messages(), strict=True)]
     if not per_episode:
         return contents, {}
     return contents, {name: np.concatenate([c[name] for c in per_episode])

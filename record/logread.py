@@ -40,7 +40,7 @@ from scps.errors import ScpsError
 MAGIC = b"\x89MCAP0\r\n"
 _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
 _MESSAGE_INDEX, _METADATA, _DATA_END = 0x07, 0x0C, 0x0F
-_TOPICS = (schema.STEP_TOPIC, schema.EPISODE_TOPIC)
+_TOPICS = (schema.STEP_TOPIC, schema.SCENE_TOPIC, schema.EPISODE_TOPIC)
 _RECORD = struct.Struct("<BQ")
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
@@ -82,6 +82,15 @@ class RawLog:
     episodes: list[Any]
     incomplete_steps: int
     truncated: bool
+    scenes: list[Any] | None = None
+
+    def scene_messages(self) -> list[Any]:
+        """The SceneColumns message of each finished episode (None where not read or absent:
+        logs written before the scene columns had a message of their own keep them in the
+        Episode message)."""
+        if self.scenes is None:
+            return [None] * len(self.episodes)
+        return self.scenes
 
     @property
     def incomplete_episodes(self) -> int:
@@ -118,7 +127,18 @@ class RawLog:
         Raises:
             LogError: a column whose size disagrees with the episode's length.
         """
-        return _concatenate_columns(self.path, self.episodes, names)
+        merged = [_Merged(list(e.columns) + (list(scene.columns) if scene is not None else []),
+                          e.length) for e, scene in zip(self.episodes, self.scene_messages(),
+                                                        strict=True)]
+        return _concatenate_columns(self.path, merged, names)
+
+
+@dataclass
+class _Merged:
+    """One episode's columns from its Episode and SceneColumns messages."""
+
+    columns: list[Any]
+    length: int
 
 
 def _string(buf: bytes, offset: int, end: int) -> tuple[str, int]:
@@ -169,11 +189,13 @@ def _decompress(compression: str, data: bytes | memoryview, size: int) -> bytes:
 class _Scanner:
     """State of one pass over a file's records."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, want_scenes: bool = True) -> None:
         self.path = path
+        self.want_scenes = want_scenes
         self.channels: dict[int, str] = {}
         self.metadata: dict[str, str] | None = None
         self.payloads: list[bytes] = []
+        self.scene_payloads: list[bytes] = []
         self.pending = 0
 
     def need_metadata(self) -> None:
@@ -192,6 +214,8 @@ class _Scanner:
             elif topic == schema.EPISODE_TOPIC:
                 self.payloads.append(buf[body + _MESSAGE_HEAD:end])
                 self.pending = 0
+            elif topic == schema.SCENE_TOPIC and self.want_scenes:
+                self.scene_payloads.append(buf[body + _MESSAGE_HEAD:end])
         elif opcode == _CHANNEL:
             (channel,) = _U16.unpack_from(buf, body)
             self.channels[channel], _ = _string(buf, body + 4, end)
@@ -223,6 +247,9 @@ class _Scanner:
                 self.channels.get(c) == schema.STEP_TOPIC for c in index):
             self.pending += sum(count for _, count in index.values())
             return  # only step messages: counted from the index, never decompressed
+        if index and self.metadata is not None and not self.want_scenes and all(
+                self.channels.get(c) == schema.SCENE_TOPIC for c in index):
+            return  # only scene columns, not wanted: never decompressed
         _, _, size, crc = _CHUNK_HEAD.unpack_from(buf, body)
         compression, offset = _string(buf, body + _CHUNK_HEAD.size, end)
         (length,) = struct.unpack_from("<Q", buf, offset)
@@ -238,18 +265,20 @@ class _Scanner:
             self._walk(data)
 
     def _indexed(self, data: bytes, buf: bytes, index: dict[int, tuple[int, int]]) -> None:
-        episodes: list[int] = []
+        offsets: dict[str, list[int]] = {schema.EPISODE_TOPIC: [], schema.SCENE_TOPIC: []}
         for channel, (start, count) in index.items():
-            if self.channels[channel] == schema.EPISODE_TOPIC:
-                episodes += [o for _, o in _ENTRY.iter_unpack(buf[start:start + 16 * count])]
-        for start in sorted(episodes):
-            if start + _RECORD.size + 2 > len(data):
-                raise _CorruptError("message index points outside its chunk")
-            opcode, record_length = _RECORD.unpack_from(data, start)
-            stop = start + _RECORD.size + record_length
-            if opcode != _MESSAGE or stop > len(data):
-                raise _CorruptError("message index points at no message")
-            self.payloads.append(data[start + _RECORD.size + _MESSAGE_HEAD:stop])
+            topic = self.channels[channel]
+            if topic in offsets:
+                offsets[topic] += [o for _, o in _ENTRY.iter_unpack(buf[start:start + 16 * count])]
+        targets = {schema.EPISODE_TOPIC: self.payloads,
+                   schema.SCENE_TOPIC: self.scene_payloads if self.want_scenes else None}
+        for topic, starts in offsets.items():
+            for start in sorted(starts):
+                payload = _indexed_payload(data, start)
+                destination = targets[topic]
+                if destination is not None:
+                    destination.append(payload)
+        episodes = offsets[schema.EPISODE_TOPIC]
         steps = [(start, count) for channel, (start, count) in index.items()
                  if self.channels[channel] == schema.STEP_TOPIC]
         if not episodes:
@@ -279,6 +308,17 @@ class _Scanner:
                 if opcode == _CHANNEL:
                     step_channels = {c for c, topic in self.channels.items()
                                      if topic == schema.STEP_TOPIC}
+
+
+def _indexed_payload(data: bytes, start: int) -> bytes:
+    """The payload of the message record at ``start`` of a decompressed chunk."""
+    if start + _RECORD.size + 2 > len(data):
+        raise _CorruptError("message index points outside its chunk")
+    opcode, record_length = _RECORD.unpack_from(data, start)
+    stop = start + _RECORD.size + record_length
+    if opcode != _MESSAGE or stop > len(data):
+        raise _CorruptError("message index points at no message")
+    return data[start + _RECORD.size + _MESSAGE_HEAD:stop]
 
 
 def _check_version(path: Path, metadata: dict[str, str]) -> dict[str, str]:
@@ -351,7 +391,7 @@ def _scan(buf: bytes, scanner: _Scanner, check_data_crc: bool = True) -> bool:
         offset = end
 
 
-def read_raw(path: str | Path, *, check_data_crc: bool = True) -> RawLog:
+def read_raw(path: str | Path, *, check_data_crc: bool = True, scenes: bool = True) -> RawLog:
     """Read one SCPS log: metadata, finished episodes, what was left out.
 
     Args:
@@ -360,6 +400,9 @@ def read_raw(path: str | Path, *, check_data_crc: bool = True) -> RawLog:
             the step chunks that are otherwise skipped and the metadata record included).
             Chunk CRCs of every chunk that is read are always verified; bulk analysis turns this
             off to skip hashing the step chunks (about 1.4 us per step).
+        scenes: read the SceneColumns messages (the ragged per-vehicle scene columns); without
+            them their chunks are skipped undecompressed and ``columns()`` lacks those columns
+            (older logs keep them in the Episode message and always have them).
 
     Returns:
         The :class:`RawLog`.
@@ -374,7 +417,7 @@ def read_raw(path: str | Path, *, check_data_crc: bool = True) -> RawLog:
     buf = path.read_bytes()
     if buf[:len(MAGIC)] != MAGIC:
         raise LogError(f"{path}: not a readable MCAP file (no MCAP magic)")
-    scanner = _Scanner(path)
+    scanner = _Scanner(path, want_scenes=scenes)
     try:
         truncated = _scan(buf, scanner, check_data_crc)
     except _TornError:
@@ -392,8 +435,21 @@ def read_raw(path: str | Path, *, check_data_crc: bool = True) -> RawLog:
                            f"'{schema.RUN_METADATA}' metadata record)")
         scanner.need_metadata()
     assert scanner.metadata is not None
-    return RawLog(path, scanner.metadata, _decode_episodes(path, scanner.payloads),
-                  scanner.pending, truncated)
+    episodes = _decode_episodes(path, scanner.payloads)
+    scene_messages = _align_scenes(path, episodes, scanner.scene_payloads) if scenes else None
+    return RawLog(path, scanner.metadata, episodes, scanner.pending, truncated, scene_messages)
+
+
+def _align_scenes(path: Path, episodes: list[Any], payloads: list[bytes]) -> list[Any]:
+    """Each finished episode's SceneColumns message (None if it has none)."""
+    by_episode: dict[int, Any] = {}
+    for number, payload in enumerate(payloads):
+        try:
+            message = schema.SceneColumns.FromString(payload)
+        except Exception as err:  # noqa: BLE001 - protobuf's DecodeError
+            raise LogError(f"{path}: corrupt log (scene message {number}: {err})") from None
+        by_episode[message.episode] = message
+    return [by_episode.get(e.episode) for e in episodes]
 
 
 def _decode_episodes(path: Path, payloads: Iterable[bytes]) -> list[Any]:

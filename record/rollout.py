@@ -16,7 +16,7 @@ import numpy as np
 
 from record.config import RunConfig, Task, episode_seed
 from record.logfile import EpisodeRecord
-from record.scenes import live_scene_columns, scenes_from_columns
+from record.scenes import ego_lanes, live_scene_columns, scenes_from_columns
 from scps.costs import evaluate, front_ttc_s
 from scps.profiles import Profile, load_profile
 from scps.shaping import shape
@@ -103,7 +103,7 @@ def simulate_episode(env: Any, policy: Any, supervisor: Supervisor, task: Task,
         scene = live_scene_columns(env)
         fields = supervisor.decide(policy.q_values(obs), scene, rng)
         fields.update(observation=np.asarray(obs, dtype=np.float32), scene=scene,
-                      speed=float(env.unwrapped.vehicle.speed))
+                      speed=float(env.unwrapped.vehicle.speed), ego_lane=int(ego_lanes(scene)[0]))
         obs, reward, terminated, truncated, info = env.step(fields["action"])
         done = bool(terminated or truncated)
         t = len(steps)

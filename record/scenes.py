@@ -113,3 +113,11 @@ def recost(columns: Mapping[str, np.ndarray], profile: Any) -> Any:
     from scps.costs import evaluate
 
     return evaluate(scenes_from_columns(columns), profile)
+
+
+def ego_lanes(columns: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The ego's current lane id per step, (N,) int32, from ragged scene columns."""
+    counts = np.asarray(columns["scene_count"], dtype=np.int64)
+    first_vehicle = np.cumsum(counts) - counts
+    ego = np.asarray(columns["scene_ego"], dtype=np.int64)
+    return np.asarray(columns["scene_lane"])[first_vehicle + ego].astype(np.int32)

@@ -18,6 +18,7 @@ SCHEMA_VERSION = 1
 PACKAGE = "scps.log.v1"
 STEP_TOPIC = "/scps/step"
 EPISODE_TOPIC = "/scps/episode"
+SCENE_TOPIC = "/scps/episode_scene"
 RUN_METADATA = "scps.run"
 
 #: per-action constraint and norm cost fields of a Step, named as the classes of scps.costs
@@ -80,6 +81,7 @@ _MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("scene", "Scene", False),
         ("seed", "uint64", False),
         ("truncated", "bool", False),
+        ("ego_lane", "int32", False),
     ],
     "Column": [
         ("name", "string", False),
@@ -97,6 +99,10 @@ _MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("cost", "double", False),
         ("violations", "uint32", False),
         ("mean_speed", "double", False),
+        ("columns", "Column", True),
+    ],
+    "SceneColumns": [
+        ("episode", "uint32", False),
         ("columns", "Column", True),
     ],
 }
@@ -134,6 +140,7 @@ MESSAGE_CLASSES = _build_classes()
 Step = MESSAGE_CLASSES["Step"]
 Episode = MESSAGE_CLASSES["Episode"]
 Column = MESSAGE_CLASSES["Column"]
+SceneColumns = MESSAGE_CLASSES["SceneColumns"]
 
 
 def file_descriptor_set(message_name: str) -> bytes:

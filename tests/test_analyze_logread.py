@@ -157,7 +157,7 @@ def test_raw_copies_and_split_chunks(handmade: Path, tmp_path: Path) -> None:
     from analyze.synth import raw_episodes, write_raw_log
 
     episodes = raw_episodes(handmade)
-    assert [len(steps) for steps, _ in episodes] == [3, 5, 2, 4]
+    assert [len(steps) for steps, _, _ in episodes] == [3, 5, 2, 4]
     metadata = {**read_raw(handmade).metadata, "experiment": "7"}
     for split in (False, True):
         copy = tmp_path / f"copy-{split}.mcap"
@@ -166,7 +166,9 @@ def test_raw_copies_and_split_chunks(handmade: Path, tmp_path: Path) -> None:
         assert raw.metadata["experiment"] == "7" and len(raw.episodes) == 4
         data = copy.read_bytes()
         torn = tmp_path / f"torn-{split}.mcap"
-        torn.write_bytes(data[: len(data) // 2])
+        footer = len(data) - 8 - (1 + 8 + 20)  # Footer record, then the closing magic
+        summary_start = int.from_bytes(data[footer + 9:footer + 17], "little")
+        torn.write_bytes(data[: summary_start * 2 // 3])  # inside the data section
         half = read_raw(torn)
         assert half.truncated and 0 < len(half.episodes) < 4
         reference = read_log(torn)

@@ -105,16 +105,14 @@ def test_offline_equals_online(recorded_log: Path) -> None:
 
 def test_verify_reports_a_tampered_log(recorded_log: Path, tmp_path: Path) -> None:
     """A log whose costs were edited must fail verification (the check can fail)."""
-    from record.logfile import EpisodeRecord, LogWriter, episode_columns
+    from record.logfile import LogWriter, episode_records
 
     contents = read_log(recorded_log)
     tampered = tmp_path / "tampered.mcap"
     with LogWriter(tampered, contents.metadata) as log:
-        for episode in contents.episodes:
-            columns = {k: np.array(v) for k, v in episode_columns(episode).items()}
-            columns["SpeedNorm"][0, 3] = 1.0 - columns["SpeedNorm"][0, 3]
-            summary = {f: getattr(episode, f) for f in REQUIRED_EPISODE_FIELDS}
-            log.write_episode(EpisodeRecord(columns, summary))
+        for record in episode_records(recorded_log):
+            record.columns["SpeedNorm"][0, 3] = 1.0 - record.columns["SpeedNorm"][0, 3]
+            log.write_episode(record)
         log.mark_complete()
     report = verify_log(tampered)
     assert report.mismatches.get("SpeedNorm") == len(contents.episodes)

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from record.logfile import EpisodeRecord, LogWriter, episode_columns, read_columns, read_log
+from record.logfile import EpisodeRecord, LogWriter, episode_records, read_columns, read_log
 from record.rollout import softmax
 from record.scenes import recost, scenes_from_columns
 from replay.reshape import (
@@ -33,16 +33,6 @@ SWEEP = (0.01, 0.1, 1.0, 10.0)
 
 
 # ----------------------------------------------------------------------------- helpers
-def episode_records(path: Path) -> list[EpisodeRecord]:
-    """The finished episodes of a log as writable records."""
-    records = []
-    for message in read_log(path).episodes:
-        summary = {f.name: getattr(message, f.name) for f in message.DESCRIPTOR.fields
-                   if f.name != "columns"}
-        records.append(EpisodeRecord(episode_columns(message), summary))
-    return records
-
-
 def write_log(path: Path, metadata: dict[str, str], records: list[EpisodeRecord]) -> Path:
     """Write a complete log of the given episodes."""
     with LogWriter(path, metadata) as log:
