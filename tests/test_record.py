@@ -332,3 +332,27 @@ def test_verify_says_when_a_log_is_truncated(recorded_log: Path, tmp_path: Path)
     result = run_cli("verify", str(cut))
     assert result.returncode == 0
     assert f"truncated log, {finished} of 3 planned episodes finished" in result.stdout
+
+
+def test_readers_accept_the_first_layout(recorded_log: Path, tmp_path: Path) -> None:
+    """Logs of the first layout keep the ragged scene columns in the Episode message."""
+    from analyze.synth import raw_episodes, write_raw_log
+    from record.logfile import encode_column, episode_records, read_columns_plain
+    from record.logread import SUMMARY_FIELDS
+
+    old_layout = []
+    for (steps, _, _), record in zip(raw_episodes(recorded_log), episode_records(recorded_log),
+                                     strict=True):
+        episode = schema.Episode(
+            **{f: record.summary[f] for f in SUMMARY_FIELDS},
+            columns=[encode_column(n, v) for n, v in record.columns.items()])
+        old_layout.append((steps, None, episode.SerializeToString()))
+    old = tmp_path / "old.mcap"
+    write_raw_log(old, read_log(recorded_log).metadata, old_layout, split=False)
+    _, expected = read_columns(recorded_log)
+    for reader in (read_columns, read_columns_plain):
+        _, got = reader(old)
+        assert set(got) == set(expected)
+        for name, values in expected.items():
+            np.testing.assert_array_equal(got[name], values, name)
+    assert verify_log(old).ok
