@@ -8,14 +8,13 @@ the decision is taken; reward and ``crashed`` are the outcome of the executed ac
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from record.config import RunConfig, Task, episode_seed
-from record.logfile import EpisodeRecord
+from record.logfile import ACTION_FIELDS, SCALAR_FIELDS, EpisodeRecord
 from record.scenes import ego_lanes, live_scene_columns, scenes_from_columns
 from scps.costs import evaluate, front_ttc_s
 from scps.profiles import Profile, load_profile
@@ -64,8 +63,6 @@ class Supervisor:
 
 
 def _stack(steps: list[dict[str, Any]], n_actions: int) -> dict[str, np.ndarray]:
-    from record.logfile import ACTION_FIELDS, SCALAR_FIELDS
-
     columns: dict[str, np.ndarray] = {}
     for name, dtype in SCALAR_FIELDS.items():
         columns[name] = np.array([s[name] for s in steps], dtype=np.dtype(dtype))
@@ -124,8 +121,3 @@ def simulate_episode(env: Any, policy: Any, supervisor: Supervisor, task: Task,
         "mean_speed": float(columns["speed"].mean()),
     }
     return EpisodeRecord(columns, summary)
-
-
-def env_config_json(config: dict[str, Any]) -> str:
-    """Canonical JSON of an environment config."""
-    return json.dumps(config, sort_keys=True)

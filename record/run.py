@@ -14,7 +14,7 @@ import multiprocessing as mp
 import platform
 import subprocess
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -183,7 +183,6 @@ class TaskSummary:
     speed_sum: float = 0.0
     dt_s: float = 1.0
     skipped: bool = False
-    records: list[dict[str, Any]] = field(default_factory=list)
 
     def add(self, record: EpisodeRecord) -> None:
         """Count one episode."""

@@ -9,8 +9,8 @@ import numpy as np
 import numpy.typing as npt
 
 from record.logfile import read_columns, run_config
-from record.scenes import recost, scenes_from_columns
-from scps.costs import front_ttc_s
+from record.scenes import scenes_from_columns
+from scps.costs import evaluate, front_ttc_s
 from scps.profiles import parse_profile
 from scps.shaping import shape
 
@@ -68,13 +68,14 @@ def verify_log(path: str | Path) -> VerifyReport:
         return report
     meta = run_config(contents.metadata)
     profile = parse_profile(contents.metadata["profile_toml"], source=f"{path} (scps.run)")
-    costs = recost(columns, profile)
+    scenes = scenes_from_columns(columns)  # built once: costs and TTC
+    costs = evaluate(scenes, profile)
     where = (columns["episode"], columns["step"])
     report.compare("violation", columns["violation"], costs.violation, _EXACT_TOL, *where)
     report.compare("cost", columns["cost"], costs.cost, _EXACT_TOL, *where)
     for name, values in {**costs.constraints, **costs.norms}.items():
         report.compare(name, columns[name], values, _EXACT_TOL, *where)
-    report.compare("ttc_front", columns["ttc_front"], front_ttc_s(scenes_from_columns(columns)),
+    report.compare("ttc_front", columns["ttc_front"], front_ttc_s(scenes),
                    _EXACT_TOL, *where)
     out = shape(columns["probs_base"], cost=columns["cost"], violation=columns["violation"],
                 method=meta["method"], delta=float(meta["delta"]), beta=float(meta["beta"]),
