@@ -23,10 +23,12 @@ schema version raise ``LogError`` exactly as ``read_log`` does.
 
 from __future__ import annotations
 
+import os
 import struct
 import threading
 import zlib
 from collections.abc import Collection, Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,6 +49,8 @@ _U32 = struct.Struct("<I")
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, crc
 _MESSAGE_HEAD = 22  # channel id u16, sequence u32, log time u64, publish time u64
 _ENTRY = struct.Struct("<QQ")  # a MessageIndex entry: log time, offset in the chunk
+_FOOTER_SIZE = _RECORD.size + 20  # summary start u64, summary offset start u64, summary crc u32
+_DATA_END_SIZE = _RECORD.size + 4  # data-section crc u32
 #: fields of the Episode message summarising an episode, with their numpy dtype
 SUMMARY_FIELDS: dict[str, str] = {
     "episode": "<u4", "seed": "<u8", "length": "<u4", "crashed": "|b1", "truncated": "|b1",
@@ -127,7 +131,7 @@ class RawLog:
         Raises:
             LogError: a column whose size disagrees with the episode's length.
         """
-        merged = [_Merged(list(e.columns) + (list(scene.columns) if scene is not None else []),
+        merged = [_Merged(e.columns if scene is None else [*e.columns, *scene.columns],
                           e.length) for e, scene in zip(self.episodes, self.scene_messages(),
                                                         strict=True)]
         return _concatenate_columns(self.path, merged, names)
@@ -137,7 +141,7 @@ class RawLog:
 class _Merged:
     """One episode's columns from its Episode and SceneColumns messages."""
 
-    columns: list[Any]
+    columns: Sequence[Any]
     length: int
 
 
@@ -338,11 +342,58 @@ def _message_index(buf: bytes, body: int, end: int) -> tuple[int, tuple[int, int
     return channel, (body + 6, size // 16)
 
 
-def _scan(buf: bytes, scanner: _Scanner, check_data_crc: bool = True) -> bool:
+class _DataCrc:
+    """The data-section CRC of a file, hashed on a helper thread while the records are read.
+
+    zlib releases the GIL while it hashes, so on a multi-core machine the hashing of the (large,
+    otherwise skipped) step chunks overlaps the decompression and decoding of the episodes. The
+    data section's end is predicted from the footer; :meth:`of` hashes in the caller's thread
+    whenever the prediction does not hold (a torn or unusual file).
+    """
+
+    _pool: tuple[int, ThreadPoolExecutor] | None = None  # (creating process id, pool)
+
+    def __init__(self, buf: bytes) -> None:
+        self._buf = buf
+        self._end = _predicted_data_end(buf)
+        self._future: Future[int] | None = None
+        if self._end is not None:
+            self._future = self._executor().submit(zlib.crc32, memoryview(buf)[:self._end])
+
+    @classmethod
+    def _executor(cls) -> ThreadPoolExecutor:
+        """This process's hashing thread (a forked child must not reuse its parent's)."""
+        if cls._pool is None or cls._pool[0] != os.getpid():
+            cls._pool = (os.getpid(), ThreadPoolExecutor(max_workers=1,
+                                                         thread_name_prefix="scps-crc"))
+        return cls._pool[1]
+
+    def of(self, end: int) -> int:
+        """CRC32 of ``buf[:end]``, the data section ending at byte ``end``."""
+        if self._future is not None and end == self._end:
+            return self._future.result()
+        return zlib.crc32(memoryview(self._buf)[:end])
+
+
+def _predicted_data_end(buf: bytes) -> int | None:
+    """Offset of the DataEnd record as the footer places it (just before the summary section,
+    or before the footer when there is none); None if the file does not end as expected."""
+    footer = len(buf) - len(MAGIC) - _FOOTER_SIZE
+    if footer < len(MAGIC) or buf[footer] != _FOOTER or buf[-len(MAGIC):] != MAGIC:
+        return None
+    (summary_start,) = struct.unpack_from("<Q", buf, footer + _RECORD.size)
+    data_end = (summary_start or footer) - _DATA_END_SIZE
+    if data_end < len(MAGIC) or _RECORD.unpack_from(buf, data_end) != (_DATA_END, 4):
+        return None
+    return data_end
+
+
+def _scan(buf: bytes, scanner: _Scanner, data_crc: _DataCrc | None) -> bool:
     """Walk the top-level records; return True if the file is torn (no valid footer).
 
     A chunk is handled once the MessageIndex records after it have been read (or when the next
-    other record, the end of the file or a tear shows that they are missing).
+    other record, the end of the file or a tear shows that they are missing). ``data_crc``
+    checks the data-section CRC at the DataEnd record (None: not checked).
     """
     offset, size = len(MAGIC), len(buf)
     chunk: tuple[int, int] | None = None
@@ -382,7 +433,7 @@ def _scan(buf: bytes, scanner: _Scanner, check_data_crc: bool = True) -> bool:
             chunk, index = (body, end), {}
         elif opcode == _DATA_END:
             (crc,) = _U32.unpack_from(buf, body)
-            if check_data_crc and crc and zlib.crc32(memoryview(buf)[:offset]) != crc:
+            if data_crc is not None and crc and data_crc.of(offset) != crc:
                 raise _CorruptError("data section CRC mismatch")
         elif opcode == _FOOTER:
             return buf[end:end + len(MAGIC)] != MAGIC
@@ -398,8 +449,8 @@ def read_raw(path: str | Path, *, check_data_crc: bool = True, scenes: bool = Tr
         path: an ``.mcap`` (or ``.mcap.partial``) file written by ``record.logfile.LogWriter``.
         check_data_crc: verify the data-section CRC of a complete file (it covers every byte,
             the step chunks that are otherwise skipped and the metadata record included).
-            Chunk CRCs of every chunk that is read are always verified; bulk analysis turns this
-            off to skip hashing the step chunks (about 1.4 us per step).
+            Chunk CRCs of every chunk that is read are always verified. The data section is
+            hashed on a helper thread while the records are read (:class:`_DataCrc`).
         scenes: read the SceneColumns messages (the ragged per-vehicle scene columns); without
             them their chunks are skipped undecompressed and ``columns()`` lacks those columns
             (older logs keep them in the Episode message and always have them).
@@ -419,7 +470,7 @@ def read_raw(path: str | Path, *, check_data_crc: bool = True, scenes: bool = Tr
         raise LogError(f"{path}: not a readable MCAP file (no MCAP magic)")
     scanner = _Scanner(path, want_scenes=scenes)
     try:
-        truncated = _scan(buf, scanner, check_data_crc)
+        truncated = _scan(buf, scanner, _DataCrc(buf) if check_data_crc else None)
     except _TornError:
         truncated = True
     except (_CorruptError, struct.error, UnicodeDecodeError, ValueError) as err:

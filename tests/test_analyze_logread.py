@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -174,3 +175,45 @@ def test_raw_copies_and_split_chunks(handmade: Path, tmp_path: Path) -> None:
         reference = read_log(torn)
         assert len(half.episodes) == len(reference.episodes)
         assert half.incomplete_steps == reference.incomplete_steps
+
+
+def _chunk_middles(data: bytes) -> list[int]:
+    """Byte offsets in the middle of each top-level chunk record of an MCAP file."""
+    import struct
+
+    from record.logread import MAGIC
+
+    offsets, offset = [], len(MAGIC)
+    while offset + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, offset)
+        if opcode == 0x06:
+            offsets.append(offset + 9 + length // 2)
+        offset += 9 + length
+    return offsets
+
+
+def test_data_crc_catches_damage_in_skipped_step_chunks(recorded_log: Path, tmp_path: Path) -> None:
+    """A flipped byte in a step chunk, which the reader skips undecompressed, is caught by the
+    data-section CRC (hashed on the helper thread, or in the caller's when the footer is not
+    where the thread expects it)."""
+    from record import logread
+
+    data = recorded_log.read_bytes()
+    assert logread._predicted_data_end(data) is not None
+    bad = tmp_path / "bad.mcap"
+    caught = 0
+    for middle in _chunk_middles(data):
+        damaged = bytearray(data)
+        damaged[middle] ^= 0x01
+        bad.write_bytes(bytes(damaged))
+        try:
+            read_raw(bad, check_data_crc=False)
+        except LogError:
+            continue  # a chunk the reader decompresses: its own CRC or decoding fails
+        with pytest.raises(LogError, match="data section CRC mismatch"):
+            read_raw(bad)
+        crc = logread._DataCrc(bytes(damaged))
+        assert crc._end is not None
+        assert crc.of(crc._end - 1) == zlib.crc32(bytes(damaged)[:crc._end - 1])  # fallback
+        caught += 1
+    assert caught >= 2  # the fixture's 3 episodes have at least 2 skipped step chunks
