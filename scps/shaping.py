@@ -43,7 +43,9 @@ from __future__ import annotations
 
 import enum
 import numbers
+import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Final, TypeAlias
 
@@ -76,6 +78,9 @@ KL_ROUNDING_ULPS: Final = 16.0
 HALLEY_ITERATIONS: Final = 20
 COLLAPSE_CHECK_ITERATION: Final = 8
 MAX_SOLVER_ITERATIONS: Final = 200
+#: The solver drops its finished states from the arrays it iterates on once fewer than this
+#: fraction of them is left (before that, finished states are iterated on but not stored again).
+COMPRESS_FRACTION: Final = 0.75
 #: Halley's correction is used only when the log-odds residual is at most this.
 HALLEY_RANGE: Final = 1.0
 #: Floor of the saturation factor 1 - delta / sup KL in the solver's first guess.
@@ -84,6 +89,8 @@ GUESS_SATURATION_FLOOR: Final = 0.25
 EXP_UNDERFLOW_ARG: Final = 760.0
 #: The solver's per-state weight scale is at least exp(-LOG_SCALE_LIMIT) (no overflow).
 LOG_SCALE_LIMIT: Final = 700.0
+#: At most this many threads shape the blocks of one call (see :func:`shaping_threads`).
+MAX_THREADS: Final = 8
 #: States per cache-sized block (2^14 states x 5 actions x 8 bytes = 640 KiB per array).
 BLOCK_STATES: Final = 16384
 
@@ -170,41 +177,48 @@ class _CostGeometry:
 
 
 @dataclass(frozen=True)
-class _Statistics:
-    """Per-state statistics of the tilted family at t that the solver needs; (M,) each.
+class _Level:
+    """The tilted family at t, as far as the stopping test needs it; (K, M) and (M,) arrays.
 
     Attributes:
+        tilted: (pi-bar / scale) * exp(-t c), not normalised.
+        power: tilted * c (the first power sum's terms, reused by :func:`_slopes`).
+        partition: column sums of ``tilted``: the scaled Z(t).
+        mean: E_t[c].
         kl: KL(pi'_t || pi-bar) = -t E_t[c] - log Z(t).
         rounding: bound on the rounding error of ``kl``, computed as the difference of terms
             of total size S = t E_t[c] + |log Z'(t)| + |log scale| (Z' the scaled partition
             function): KL_ROUNDING_ULPS * eps * S.
         gap: sup_t KL - KL(t) = log(Z(t) / Z(inf)) + t E_t[c], computed without cancellation.
+    """
+
+    tilted: FloatArray
+    power: FloatArray
+    partition: FloatArray
+    mean: FloatArray
+    kl: FloatArray
+    rounding: FloatArray
+    gap: FloatArray
+
+    def take(self, states: IndexArray) -> _Level:
+        """The level of the given states only (C-contiguous copies)."""
+        return _Level(*_compress(states, self.tilted, self.power, self.partition, self.mean,
+                                 self.kl, self.rounding, self.gap))
+
+
+@dataclass(frozen=True)
+class _Statistics:
+    """What a solver step needs at t, each (M,): the level's ``kl`` and ``gap``, and
+
+    Attributes:
         variance: Var_t[c]; dKL/dt = t Var_t[c].
         skewness: third central moment E_t[(c - E_t c)^3]; dVar_t/dt = -skewness.
     """
 
     kl: FloatArray
-    rounding: FloatArray
     gap: FloatArray
     variance: FloatArray
     skewness: FloatArray
-
-    def take(self, states: IndexArray) -> _Statistics:
-        """The statistics of the given states only."""
-        return _Statistics(
-            self.kl[states], self.rounding[states], self.gap[states], self.variance[states],
-            self.skewness[states],
-        )
-
-
-@dataclass(frozen=True)
-class _Moments:
-    """Tilted family at t: tilted (K, M) = (pi-bar / scale) * exp(-t c), not normalised;
-    partition (M,), its column sums (the scaled Z(t)); and the solver statistics."""
-
-    tilted: FloatArray
-    partition: FloatArray
-    stats: _Statistics
 
 
 @dataclass(frozen=True)
@@ -299,7 +313,8 @@ def shape(
     probs_2d, cost_2d, violation_2d, one_state = _validated_arrays(probs, cost, violation)
     n_states = probs_2d.shape[0]
     outputs = _Outputs.empty(*probs_2d.shape)
-    for start in range(0, n_states, BLOCK_STATES):
+
+    def shape_block(start: int) -> None:
         rows = slice(start, min(start + BLOCK_STATES, n_states))
         base = _action_major(probs_2d[rows])
         _check_row_sums(base, start, one_state)
@@ -314,7 +329,47 @@ def shape(
         )
         shaped = shaper(problem)
         outputs.store(rows, problem, shaped, _reported_kl(method, shaped, problem))
+
+    _for_each_block(shape_block, range(0, n_states, BLOCK_STATES))
     return outputs.result(one_state)
+
+
+def _for_each_block(work: Callable[[int], None], starts: range) -> None:
+    """Run ``work`` on every block start, on up to :func:`shaping_threads` threads.
+
+    Blocks write disjoint rows and each state's result depends on that state alone, so the
+    results are identical for any number of threads; numpy releases the GIL inside its loops.
+    An error is raised for the first failing block in order (e.g. the first bad row).
+    """
+    threads = min(shaping_threads(), len(starts))
+    if threads <= 1:
+        for start in starts:
+            work(start)
+        return
+    for _ in _executor(threads).map(work, starts):
+        pass
+
+
+def shaping_threads() -> int:
+    """Threads :func:`shape` uses for inputs of several blocks: ``SCPS_THREADS`` if set (an
+    integer >= 1), else the CPUs this process may run on, at most MAX_THREADS."""
+    setting = os.environ.get("SCPS_THREADS", "").strip()
+    if setting:
+        if not setting.isdigit() or int(setting) < 1:
+            raise ScpsError(f"SCPS_THREADS must be an integer >= 1, got {setting!r}")
+        return int(setting)
+    return max(1, min(MAX_THREADS, len(os.sched_getaffinity(0))))
+
+
+_EXECUTOR: dict[tuple[int, int], ThreadPoolExecutor] = {}  # (process id, threads) -> pool
+
+
+def _executor(threads: int) -> ThreadPoolExecutor:
+    """This process's pool of ``threads`` workers (a forked child gets a pool of its own)."""
+    key = (os.getpid(), threads)
+    if key not in _EXECUTOR:
+        _EXECUTOR[key] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="scps-shape")
+    return _EXECUTOR[key]
 
 
 def _reported_kl(method: str, shaped: _Shaped, problem: _Problem) -> FloatArray:
@@ -360,11 +415,14 @@ def _as_float_array(name: str, values: ArrayLike) -> FloatArray:
 
 
 def _check_values(name: str, array: FloatArray) -> None:
-    """Raise unless every entry of ``array`` is finite and >= 0."""
-    if not np.isfinite(array).all():
+    """Raise unless every entry of ``array`` is finite and >= 0 (NaN propagates through min)."""
+    if not array.size:
+        return
+    lowest, highest = array.min(), array.max()
+    if not (np.isfinite(lowest) and np.isfinite(highest)):
         raise ScpsError(f"{name} contains NaN or inf values")
-    if array.size and array.min() < 0.0:
-        raise ScpsError(f"{name} contains negative values (min {array.min():.6g})")
+    if lowest < 0.0:
+        raise ScpsError(f"{name} contains negative values (min {lowest:.6g})")
 
 
 def _validated_arrays(
@@ -566,14 +624,14 @@ def _tilt(weights: FloatArray, excess: FloatArray, inv_temperature: float) -> Fl
 # ----------------------------------------------------------------------------- adaptive solver
 
 
-def _tilted_moments(
+def _level(
     weights: FloatArray,
     excess: FloatArray,
     log_scale: FloatArray,
     floor_scaled: FloatArray,
     inv_temperature: FloatArray,
-) -> _Moments:
-    """Evaluate the tilted family at t = ``inv_temperature`` (M,).
+) -> _Level:
+    """Evaluate the tilted family at t = ``inv_temperature`` (M,) up to its KL.
 
     Works with pi-bar divided by a per-state scale (see :func:`_scaled_weights`) so that the
     largest cheapest-action weight is 1: partition and power sums then stay far from the
@@ -586,36 +644,51 @@ def _tilted_moments(
         floor_scaled: (M,) pi-bar mass where c == 0, i.e. Z(inf), divided by the scale.
         inv_temperature: (M,) t > 0.
     """
-    tilted = np.exp(excess * -inv_temperature)
+    tilted = np.multiply(excess, -inv_temperature)
+    np.exp(tilted, out=tilted)
     tilted *= weights
     partition = tilted.sum(axis=0)  # scaled Z(t): Z(t) = partition * exp(log_scale)
     power = tilted * excess
-    raw1 = power.sum(axis=0) / partition
-    power *= excess
-    raw2 = power.sum(axis=0) / partition
-    power *= excess
-    raw3 = power.sum(axis=0) / partition
-    variance = raw2 - raw1 * raw1
-    skewness = raw3 - raw1 * (3.0 * raw2 - 2.0 * raw1 * raw1)
-    mean_term = inv_temperature * raw1
+    mean = power.sum(axis=0)
+    mean /= partition
+    mean_term = inv_temperature * mean
     log_partition = np.log(partition)
-    kl = -mean_term - (log_partition + log_scale)
-    magnitude = mean_term + np.abs(log_partition) - log_scale
-    rounding = magnitude * (KL_ROUNDING_ULPS * np.finfo(np.float64).eps)
+    kl = log_partition + log_scale
+    kl += mean_term
+    np.negative(kl, out=kl)
+    rounding = np.abs(log_partition)
+    rounding += mean_term
+    rounding -= log_scale
+    rounding *= KL_ROUNDING_ULPS * np.finfo(np.float64).eps
     with np.errstate(over="ignore"):  # only when the scale was clamped
         excess_ratio = (partition - floor_scaled) / floor_scaled
-    gap = np.log1p(excess_ratio) + mean_term
+    gap = np.log1p(excess_ratio)
+    gap += mean_term
     overflowed = np.flatnonzero(np.isinf(excess_ratio))
     if overflowed.size:
         gap[overflowed] = log_partition[overflowed] - np.log(floor_scaled[overflowed])
         gap[overflowed] += mean_term[overflowed]
-    return _Moments(tilted, partition, _Statistics(kl, rounding, gap, variance, skewness))
+    return _Level(tilted, power, partition, mean, kl, rounding, gap)
+
+
+def _slopes(level: _Level, excess: FloatArray) -> _Statistics:
+    """Add Var_t[c] and the third central moment to a level (same M states, excess (K, M))."""
+    power = level.power * excess
+    raw2 = power.sum(axis=0)
+    raw2 /= level.partition
+    power *= excess
+    raw3 = power.sum(axis=0)
+    raw3 /= level.partition
+    raw1 = level.mean
+    variance = raw2 - raw1 * raw1
+    skewness = raw3 - raw1 * (3.0 * raw2 - 2.0 * raw1 * raw1)
+    return _Statistics(level.kl, level.gap, variance, skewness)
 
 
 def _scaled_weights(
     weights: FloatArray, floor_weights: FloatArray, floor_mass: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Per-state scale for :func:`_tilted_moments`: the largest weight among zero-excess actions.
+    """Per-state scale for :func:`_level`: the largest weight among zero-excess actions.
 
     Its log is clamped at -LOG_SCALE_LIMIT so that no scaled weight exceeds exp(700).
 
@@ -633,7 +706,7 @@ def _scaled_weights(
 
 
 def _initial_bracket(
-    weights: FloatArray, excess: FloatArray, sup_kl: FloatArray, delta: float
+    weights: FloatArray, excess: FloatArray, floor: BoolArray, sup_kl: FloatArray, delta: float
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Bracket [lo, hi] with KL(lo) < delta < KL(hi) and a first guess for t, each (M,).
 
@@ -649,12 +722,13 @@ def _initial_bracket(
     Args:
         weights: (K, M) pi-bar.
         excess: (K, M) excess cost c in [0, 1].
+        floor: (K, M) c == 0.
         sup_kl: (M,) KL(inf) > delta.
         delta: KL budget.
     """
     cost_range = excess.max(axis=0)
-    # zeros lifted above every excess (<= 1), so the minimum is over positive entries
-    smallest_gap = (excess + (excess == 0.0) * 2.0).min(axis=0)
+    # zeros lifted to 1 >= every excess, so the minimum is over the positive entries
+    smallest_gap = (excess + floor).min(axis=0)
     lo = np.sqrt(8.0 * delta) / cost_range
     hi = EXP_UNDERFLOW_ARG / smallest_gap
     power = weights * excess
@@ -668,7 +742,7 @@ def _initial_bracket(
     saturation = np.maximum(1.0 - delta / sup_kl, GUESS_SATURATION_FLOOR)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         guess = np.sqrt((2.0 * delta) / (variance * saturation))
-        guess *= np.exp(np.clip(guess * skewness / (6.0 * variance), -1.0, 1.0))
+        guess *= np.exp(np.minimum(np.maximum(guess * skewness / (6.0 * variance), -1.0), 1.0))
     return lo, hi, np.fmin(np.fmax(guess, lo), hi)  # NaN (rounding) -> lo
 
 
@@ -719,6 +793,20 @@ def _log_odds_step(
     return np.where(inside, proposal, np.sqrt(lo * hi))
 
 
+def _narrow(lo: FloatArray, hi: FloatArray, inv_temperature: FloatArray, above: BoolArray
+            ) -> tuple[FloatArray, FloatArray]:
+    """The bracket after evaluating KL at t in [lo, hi] (each (M,)): t replaces hi where
+    KL(t) > delta (``above``), lo elsewhere.
+
+    Branch-free (a select on a mask as random as ``above`` is several times slower): t / 1 = t
+    and t / 0 = inf, t * 1 = t and t * 0 = 0 < lo, so min / max pick exactly t or the old end.
+    """
+    below = ~above
+    with np.errstate(divide="ignore"):
+        new_hi = np.minimum(hi, inv_temperature / above)
+    return np.maximum(lo, inv_temperature * below), new_hi
+
+
 def _compress(keep: IndexArray, *arrays: NDArray[Any]) -> list[NDArray[Any]]:
     """C-contiguous copies of the columns ``keep`` of (K, M) or entries of (M,) arrays."""
     return [array.take(keep, axis=-1) for array in arrays]
@@ -758,48 +846,51 @@ def _solve_budget(
         probs[:, unsolvable] = _renormalise(limit[0], limit[1])
         if not rows.size:
             return _Solution(probs, inv_temperature, solvable)
-        weights, excess, floor_weights, floor_mass, sup_kl = _compress(
-            rows, weights, excess, floor_weights, floor_mass, sup_kl
+        weights, excess, floor, floor_weights, floor_mass, sup_kl = _compress(
+            rows, weights, excess, floor, floor_weights, floor_mass, sup_kl
         )
-    lo, hi, t = _initial_bracket(weights, excess, sup_kl, delta)
+    lo, hi, t = _initial_bracket(weights, excess, floor, sup_kl, delta)
     weights, log_scale, floor_scaled = _scaled_weights(weights, floor_weights, floor_mass)
     log_odds_target = np.log(delta) - np.log(sup_kl - delta)
     tolerance = KL_REL_TOL * delta + KL_ABS_TOL
+    pending = np.ones(rows.size, dtype=bool)  # not yet stored (finished states may iterate on)
     for iteration in range(MAX_SOLVER_ITERATIONS):
         family = (weights, excess, log_scale, floor_scaled)
-        moments = _tilted_moments(*family, t)
-        stats = moments.stats
-        above = stats.kl > delta
-        hi = np.where(above, t, hi)
-        lo = np.where(above, lo, t)
-        finished = np.abs(stats.kl - delta) <= tolerance + stats.rounding
+        level = _level(*family, t)
+        lo, hi = _narrow(lo, hi, t, level.kl > delta)
+        finished = np.abs(level.kl - delta) <= tolerance + level.rounding
         if iteration >= COLLAPSE_CHECK_ITERATION:
-            finished = _settle_collapsed(moments, family, t, lo, hi, finished)
+            finished = _settle_collapsed(level, family, t, lo, hi, finished)
+        finished &= pending
         done = np.flatnonzero(finished)
         if done.size:
-            probs[:, rows[done]] = moments.tilted.take(done, axis=1) / moments.partition[done]
+            probs[:, rows[done]] = level.tilted.take(done, axis=1) / level.partition[done]
             inv_temperature[rows[done]] = t[done]
-            if finished.all():
+            pending[done] = False
+            left = int(np.count_nonzero(pending))
+            if not left:
                 break
-            keep = _at_least_two(np.flatnonzero(~finished))
-            rows, weights, excess, log_scale, floor_scaled = _compress(
-                keep, rows, weights, excess, log_scale, floor_scaled
-            )
-            log_odds_target, lo, hi, t = _compress(keep, log_odds_target, lo, hi, t)
-            stats = stats.take(keep)
+            if left < COMPRESS_FRACTION * pending.size:
+                keep = _at_least_two(np.flatnonzero(pending))
+                rows, weights, excess, log_scale, floor_scaled, pending = _compress(
+                    keep, rows, weights, excess, log_scale, floor_scaled, pending
+                )
+                log_odds_target, lo, hi, t = _compress(keep, log_odds_target, lo, hi, t)
+                level = level.take(keep)
         if iteration < HALLEY_ITERATIONS:
-            t = _log_odds_step(t, stats, log_odds_target, (lo, hi))
+            t = _log_odds_step(t, _slopes(level, excess), log_odds_target, (lo, hi))
         else:
             t = np.sqrt(lo * hi)
     else:  # not reached in practice: bisection collapses any bracket within ~70 iterations
-        at_lo = _tilted_moments(weights, excess, log_scale, floor_scaled, lo)
-        probs[:, rows] = at_lo.tilted / at_lo.partition
-        inv_temperature[rows] = lo
+        at_lo = _level(weights, excess, log_scale, floor_scaled, lo)
+        left_rows = rows[pending]
+        probs[:, left_rows] = (at_lo.tilted / at_lo.partition)[:, pending]
+        inv_temperature[left_rows] = lo[pending]
     return _Solution(probs, inv_temperature, solvable)
 
 
 def _settle_collapsed(
-    moments: _Moments,
+    level: _Level,
     family: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
     inv_temperature: FloatArray,
     lo: FloatArray,
@@ -808,18 +899,18 @@ def _settle_collapsed(
 ) -> BoolArray:
     """Finish states whose bracket collapsed to rounding level before reaching the tolerance.
 
-    Those with KL(t) > delta are moved to t = lo (KL(lo) < delta) in place: ``moments``'
+    Those with KL(t) > delta are moved to t = lo (KL(lo) < delta) in place: ``level``'s
     tilted and partition columns and ``inv_temperature`` are overwritten. ``family`` holds the
-    first four arguments of :func:`_tilted_moments`; arrays are (K, M) and (M,). Returns the
-    updated (M,) ``finished`` mask.
+    first four arguments of :func:`_level`; arrays are (K, M) and (M,). Returns the updated
+    (M,) ``finished`` mask.
     """
     collapsed = ~finished & (hi - lo <= 4.0 * np.finfo(np.float64).eps * hi)
     retreat = _at_least_two(np.flatnonzero(collapsed & (lo < inv_temperature)))
     if retreat.size:
         inv_temperature[retreat] = lo[retreat]
-        at_lo = _tilted_moments(*_compress(retreat, *family, lo))
-        moments.tilted[:, retreat] = at_lo.tilted
-        moments.partition[retreat] = at_lo.partition
+        at_lo = _level(*_compress(retreat, *family, lo))
+        level.tilted[:, retreat] = at_lo.tilted
+        level.partition[retreat] = at_lo.partition
     return finished | collapsed
 
 
