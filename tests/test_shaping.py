@@ -476,6 +476,31 @@ def test_blocks_do_not_change_results(monkeypatch: pytest.MonkeyPatch) -> None:
         np.testing.assert_array_equal(getattr(blocked, field.name), getattr(whole, field.name))
 
 
+@pytest.mark.parametrize("threads", ["1", "2", "3"])
+def test_threads_do_not_change_results(monkeypatch: pytest.MonkeyPatch, threads: str) -> None:
+    probs, cost, violation = random_instances(seed=4, n=60)
+    monkeypatch.setenv("SCPS_THREADS", "1")
+    whole = shape(probs, cost=cost, violation=violation, method="adaptive")
+    monkeypatch.setattr(shaping, "BLOCK_STATES", 8)
+    monkeypatch.setenv("SCPS_THREADS", threads)
+    assert shaping.shaping_threads() == int(threads)
+    threaded = shape(probs, cost=cost, violation=violation, method="adaptive")
+    for field in dataclasses.fields(ShapeResult):
+        np.testing.assert_array_equal(getattr(threaded, field.name), getattr(whole, field.name))
+
+
+@pytest.mark.parametrize("setting", ["0", "two", "-1", "1.5"])
+def test_bad_thread_setting(monkeypatch: pytest.MonkeyPatch, setting: str) -> None:
+    monkeypatch.setenv("SCPS_THREADS", setting)
+    with pytest.raises(ValueError, match=f"SCPS_THREADS must be an integer >= 1, got '{setting}'"):
+        shaping.shaping_threads()
+
+
+def test_default_threads(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("SCPS_THREADS", raising=False)
+    assert 1 <= shaping.shaping_threads() <= shaping.MAX_THREADS
+
+
 def test_empty_batch() -> None:
     out = shape(np.empty((0, 5)), cost=np.empty((0, 5)), violation=np.empty((0, 5)),
                 method="adaptive")
@@ -568,12 +593,16 @@ def test_invalid_input_raises(overrides: dict[str, object], message: str) -> Non
         call(**overrides)
 
 
-def test_row_sum_error_names_the_global_row(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("threads", ["1", "4"])
+def test_row_sum_error_names_the_global_row(monkeypatch: pytest.MonkeyPatch, threads: str) -> None:
+    """The first bad row is named, also when later blocks (on other threads) fail too."""
     monkeypatch.setattr(shaping, "BLOCK_STATES", 2)
-    probs = np.full((5, 2), 0.5)
+    monkeypatch.setenv("SCPS_THREADS", threads)
+    probs = np.full((9, 2), 0.5)
     probs[3] = [0.5, 0.7]
+    probs[6] = [0.1, 0.1]
     with pytest.raises(ValueError, match=r"probs row 3 sums to 1\.2"):
-        shape(probs, cost=np.zeros((5, 2)), violation=np.zeros((5, 2)), method="filter")
+        shape(probs, cost=np.zeros((9, 2)), violation=np.zeros((9, 2)), method="filter")
 
 
 def test_valid_inputs_within_tolerance_pass() -> None:
