@@ -5,16 +5,21 @@ Usage: ``python benchmarks/bench_shape.py [--n N] [--reference-n M] [--repeats R
 
 Inputs are random but realistic: softmax of random Q-values (per-state spread), binary-ish norm
 costs (a count of 6 boolean norms, 0..6), ~10 % violating actions and a few states where every
-action violates. Prints states/s of the batched adaptive path and of the per-state reference
-(``tests/shaping_reference.py``, on the first M of the same states), each the best of R runs,
-their ratio, and the batched throughput of every method. No assertions: numbers only.
+action violates. Prints states/s of the batched adaptive path (on the threads that
+``scps.shaping.shaping_threads`` picks, and on one thread) and of two per-state brentq
+implementations on the first M of the same states: the plain-Python ``math`` reference of the
+tests (``tests/shaping_reference.py``) and a numpy-per-state one written the usual way; each the
+best of R runs; the ratios; and the batched throughput of every method. No assertions.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
+import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +27,7 @@ from numpy.typing import NDArray
 from scipy.optimize import brentq
 from timing import best_time_s  # noqa: E402  (benchmarks/timing.py)
 
-from scps.shaping import METHODS, Branch, ShapeResult, shape
+from scps.shaping import METHODS, Branch, ShapeResult, shape, shaping_threads
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from shaping_reference import reference_shape  # noqa: E402
@@ -85,6 +90,20 @@ def numpy_per_state_adaptive(probs: FloatArray, cost: FloatArray, violation: Flo
     return out
 
 
+@contextlib.contextmanager
+def single_thread() -> Iterator[None]:
+    """Run :func:`scps.shape` on one thread inside the block (SCPS_THREADS=1)."""
+    previous = os.environ.get("SCPS_THREADS")
+    os.environ["SCPS_THREADS"] = "1"
+    try:
+        yield
+    finally:
+        if previous is None:
+            del os.environ["SCPS_THREADS"]
+        else:
+            os.environ["SCPS_THREADS"] = previous
+
+
 def branch_mix(branch: NDArray[np.int8]) -> str:
     """Share of each branch, e.g. 'SOLVED 91.2 %, ...'."""
     counts = np.bincount(branch, minlength=len(Branch))
@@ -108,25 +127,28 @@ def main(argv: list[str] | None = None) -> None:
         return shape(probs, cost=cost, violation=violation, method=method)
 
     print(f"adaptive branch mix (delta 0.1): {branch_mix(np.asarray(run('adaptive').branch))}")
-    batched = best_time_s(lambda: run("adaptive"), args.repeats)
-    batched_rate = args.n / batched
+    threads = shaping_threads()
+    batched_rate = args.n / best_time_s(lambda: run("adaptive"), args.repeats)
+    with single_thread():
+        single_rate = args.n / best_time_s(lambda: run("adaptive"), args.repeats)
     m = args.reference_n
     reference = best_time_s(
         lambda: reference_shape(probs[:m], cost[:m], violation[:m], "adaptive"), args.repeats
     )
     reference_rate = m / reference
-    print(f"batched adaptive : {batched_rate:12,.0f} states/s  (N={args.n:,}, best of "
-          f"{args.repeats})")
-    print(f"brentq reference : {reference_rate:12,.0f} states/s  (N={m:,}, best of "
-          f"{args.repeats})")
-    print(f"RATIO            : {batched_rate / reference_rate:12,.0f} x  (vs the plain-Python "
-          "math reference of the tests)")
     plain = best_time_s(lambda: numpy_per_state_adaptive(probs[:m], cost[:m], violation[:m]),
-                      args.repeats)
+                        args.repeats)
     plain_rate = m / plain
+    print(f"batched adaptive : {batched_rate:12,.0f} states/s  (N={args.n:,}, {threads} "
+          f"thread(s), best of {args.repeats})")
+    print(f"  one thread     : {single_rate:12,.0f} states/s  (SCPS_THREADS=1)")
+    print(f"brentq reference : {reference_rate:12,.0f} states/s  (N={m:,}, plain-Python math "
+          "reference of the tests)")
     print(f"numpy per state  : {plain_rate:12,.0f} states/s  (N={m:,}, brentq on log beta)")
-    print(f"RATIO            : {batched_rate / plain_rate:12,.0f} x  (vs the numpy per-state "
-          "implementation)")
+    for label, rate in (("plain-Python math reference", reference_rate),
+                        ("numpy per-state implementation", plain_rate)):
+        print(f"RATIO vs the {label}: {batched_rate / rate:,.0f}x ({threads} thread(s)), "
+              f"{single_rate / rate:,.0f}x (one thread)")
     check = run("adaptive")
     deviation = np.abs(numpy_per_state_adaptive(probs[:m], cost[:m], violation[:m])
                        - np.asarray(check.probs)[:m]).max()
