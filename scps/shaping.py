@@ -36,7 +36,10 @@ shaped alone (1-D input), as a row of any batch, or in any block.
 Performance: states are processed in blocks of ``BLOCK_STATES`` to keep temporaries near the CPU
 cache; each block is fully vectorised (there is no Python loop over states). Inside a block,
 arrays are action-major, shape (K, B): a reduction over actions is a sum of K contiguous rows,
-several times faster than reducing the short last axis of a (B, K) array.
+several times faster than reducing the short last axis of a (B, K) array. Inputs of several
+blocks are shaped on a pool of threads (numpy releases the GIL inside its loops), as many as
+:func:`shaping_threads` says: the environment variable ``SCPS_THREADS``, else the usable CPUs (at
+most ``MAX_THREADS``). Results are bit-identical for any number of threads.
 """
 
 from __future__ import annotations
