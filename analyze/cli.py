@@ -28,14 +28,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
              "runs/record, where 'scps record' writes")
     add("--json", type=Path, metavar="FILE", help="write the JSON report here")
     add("--tables", type=Path, metavar="DIR",
-        help="write Tables 2, 3, 5 (Markdown, CSV, LaTeX) and metrics.csv here")
+        help="write Tables 2, 3, 5 (Markdown, CSV, LaTeX) and metrics.csv here; with --paper "
+             "also claims.md / claims.csv (the paper's claims checked against ours)")
     add("--figures", type=Path, metavar="DIR",
         help="write Fig. 2, Fig. 3 and the per-norm cost breakdown (PNG, PDF) here")
     add("--profile", metavar="P",
         help="also report every run's cost metrics re-costed under this profile "
              "(name or TOML path)")
     add("--paper", action="store_true",
-        help="put the paper's published values next to ours (tables and JSON)")
+        help="put the paper's published values next to ours (tables and JSON) and check "
+             "the paper's claims (claims.md / claims.csv with --tables, 'claims' in the JSON)")
     add("--skip-bad", action="store_true",
         help="skip unreadable files with a warning instead of failing")
     add("--env-in", default="in-distribution", metavar="NAME",
@@ -71,7 +73,21 @@ def _write_tables(analysis: Any, paper: Any, args: argparse.Namespace) -> list[P
             written.append(path)
     metrics = directory / "metrics.csv"
     analysis.summary.to_csv(metrics)
-    return [*written, metrics]
+    written.append(metrics)
+    if paper is not None:
+        written += _write_claims(analysis, paper, args)
+    return written
+
+
+def _write_claims(analysis: Any, paper: Any, args: argparse.Namespace) -> list[Path]:
+    """``claims.md`` and ``claims.csv`` (:mod:`analyze.claims`) next to the tables."""
+    from analyze import claims
+
+    rows = claims.check_claims(analysis, paper, env_in=args.env_in, env_zero=args.env_zero)
+    paths = [args.tables / "claims.md", args.tables / "claims.csv"]
+    paths[0].write_text(claims.to_markdown(rows), encoding="utf-8")
+    paths[1].write_text(claims.to_csv(rows), encoding="utf-8")
+    return paths
 
 
 def _write_figures(analysis: Any, args: argparse.Namespace) -> tuple[list[Path], list[str]]:

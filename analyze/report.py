@@ -8,7 +8,8 @@ Top level::
                    "recost_profile": null | "efficient"},
       "inputs": {"runs": 150, "steps": 301234, "episodes": 15000, "incomplete_episodes": 0,
                  "notes": ["..."]},
-      "configurations": [CONFIGURATION, ...]
+      "configurations": [CONFIGURATION, ...],
+      "claims": [CLAIM, ...]                     # only with --paper
     }
 
 CONFIGURATION (one per configuration, sorted by id)::
@@ -35,6 +36,11 @@ STAT is ``{"mean", "sem", "ci95": [lo, hi], "n", "per_experiment": {"<experiment
 PAIRED is the :class:`analyze.stats.Paired` fields. Undefined numbers (NaN) are null. The
 ``paper`` entry (with ``--paper``) holds the published value of that configuration in the
 report's units (cost per hour, not per 100 hours; Table 5 entries are percent changes).
+
+CLAIM (with ``--paper``; :mod:`analyze.claims`) is one row of ``claims.md``: ``{"id": "1a",
+"claim", "paper", "ours", "verdict", "detail"}`` (text; ``verdict`` one of
+:data:`analyze.claims.VERDICTS`) and ``values``, the numbers behind ``ours`` (``change_pct``,
+``ci_lo``, ``ci_hi``, ``p_value``, ``n``, ``paper_change_pct``, ``<part>.mean_diff``...).
 """
 
 from __future__ import annotations
@@ -47,8 +53,10 @@ import numpy as np
 import pandas as pd
 
 from analyze.analysis import Analysis
+from analyze.claims import check_claims
 from analyze.metrics import HEADLINE
 from analyze.paper import PAPER_BETA, PAPER_DELTA, paper_number
+from analyze.tables import IN_DISTRIBUTION, ZERO_SHOT
 
 SCHEMA = "scps-analyze/1"
 
@@ -170,7 +178,7 @@ def to_json_dict(analysis: Analysis, paper: pd.DataFrame | None = None,
     configs = analysis.configs
     recorded = configs[configs["recosted_from"].isna()]
     settings = analysis.settings
-    return clean({
+    report: dict[str, Any] = {
         "schema": SCHEMA,
         "settings": {"confidence": settings.confidence, "n_resamples": settings.n_resamples,
                      "seed": settings.seed, "recost_profile": analysis.recost_profile},
@@ -181,4 +189,16 @@ def to_json_dict(analysis: Analysis, paper: pd.DataFrame | None = None,
                    "notes": list(analysis.notes)},
         "configurations": [configuration_entry(analysis, str(c), paper, paper_envs)
                            for c in sorted(configs.index)],
-    })
+    }
+    if paper is not None:
+        report["claims"] = [c.as_dict() for c in check_claims(analysis, paper,
+                                                              **_claim_envs(paper_envs or {}))]
+    return clean(report)
+
+
+def _claim_envs(paper_envs: Mapping[str, str]) -> dict[str, str]:
+    """``env_in`` / ``env_zero`` of :func:`analyze.claims.check_claims`: our names of the paper's
+    environments (each the paper's own name unless ``paper_envs`` maps another one to it)."""
+    ours = {paper_env: env for env, paper_env in paper_envs.items()}
+    return {"env_in": ours.get(IN_DISTRIBUTION, IN_DISTRIBUTION),
+            "env_zero": ours.get(ZERO_SHOT, ZERO_SHOT)}

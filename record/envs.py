@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -65,12 +66,20 @@ def resolve_env(spec: str) -> tuple[str, dict[str, Any]]:
     return path.stem, {**copy.deepcopy(IN_DISTRIBUTION), **overrides}
 
 
-def make_env(config: dict[str, Any], *, render: bool = False) -> Any:
+def fast_sim_enabled() -> bool:
+    """Whether :func:`make_env` installs :mod:`record.fastsim` (unless ``SCPS_FASTSIM=0``)."""
+    return os.environ.get("SCPS_FASTSIM", "1").strip() != "0"
+
+
+def make_env(config: dict[str, Any], *, render: bool = False, fast_sim: bool | None = None) -> Any:
     """Create the highway-env environment (imports gymnasium and highway-env lazily).
 
     Args:
         config: highway-env config overrides, e.g. from :func:`resolve_env`.
         render: create it with ``render_mode="rgb_array"``.
+        fast_sim: install (True) or remove (False) the bit-exact simulation speed-ups of
+            :mod:`record.fastsim` (they patch highway-env's classes, so for the whole process);
+            default :func:`fast_sim_enabled`. Results are identical either way.
 
     Returns:
         A gymnasium environment.
@@ -78,4 +87,10 @@ def make_env(config: dict[str, Any], *, render: bool = False) -> Any:
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments)
 
+    from record import fastsim
+
+    if fast_sim_enabled() if fast_sim is None else fast_sim:
+        fastsim.install()
+    else:
+        fastsim.uninstall()
     return gym.make(ENV_ID, config=copy.deepcopy(config), render_mode="rgb_array" if render else None)

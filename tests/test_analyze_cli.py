@@ -45,7 +45,8 @@ def test_end_to_end(logs: Path, tmp_path: Path) -> None:
     assert result.returncode == 0, result.stderr
     assert "short__unsupervised__cautious" in result.stdout
     assert "short__unsupervised__efficient (re-costed from cautious)" in result.stdout
-    assert {p.name for p in (out / "tables").iterdir()} == EXPECTED_TABLE_FILES | {"metrics.csv"}
+    written = {p.name for p in (out / "tables").iterdir()}
+    assert written == EXPECTED_TABLE_FILES | {"metrics.csv", "claims.md", "claims.csv"}
     assert {p.name for p in (out / "figures").iterdir()} == EXPECTED_FIGURES
     table2 = (out / "tables" / "table2.md").read_text()
     assert "| Unsupervised |" in table2 and "33.07 ± 2.62" in table2

@@ -1,0 +1,812 @@
+"""A deterministic check of the paper's claims (Sections 6.1-6.2, Appendices C, D) against ours.
+
+:func:`check_claims` turns an :class:`analyze.analysis.Analysis` and the published values
+(:func:`analyze.paper.load_paper`) into one :class:`Claim` row per (sub-)claim: its id, the claim
+in a few words, the paper's number(s), ours, a verdict and a machine-written detail.
+:func:`to_markdown` / :func:`to_csv` render them (``scps analyze --paper --tables DIR`` writes
+``claims.md`` and ``claims.csv``; the JSON report gets a ``claims`` list).
+
+Evidence. Every comparison is *paired* on the experiments both configurations share (same seeds;
+the comparison :attr:`Analysis.paired` makes against unsupervised, made here between any two
+configurations), over the per-experiment metrics (:attr:`Analysis.per_experiment`, or
+:attr:`Analysis.action_rates` for Fig. 2):
+
+* *significant* = two-sided paired t-test p < 0.05 (the Wilcoxon test cannot reach 0.05 with the
+  paper's 5 experiments); when every difference is equal the t statistic is undefined and p is
+  taken as 1 (all differences 0) or 0 (all equal and non-zero);
+* *relative change* = ``100 (mean treatment - mean baseline) / mean baseline`` (0 when both
+  means are 0, ±inf when only the baseline's is), with a seeded percentile bootstrap CI
+  resampling the shared experiments in pairs (the analysis' confidence, resamples and seed);
+* a difference of two relative changes (claims 7e, 9e) has a CI resampling each pair's
+  experiments independently (conservative when they are the same experiments); it is
+  significant when that CI excludes 0;
+* the paper's relative changes are computed from its table means (Tables 2, 3) or read from
+  Table 5; its text's rounded figure ("~97 %", ">= 89 %") is shown next to them.
+
+Verdict rules (applied mechanically; :data:`RULES` prints them under the table):
+
+* a **quantitative** claim (a percent change) *holds* when the paper's number lies in our CI of
+  the relative change; it *holds qualitatively* when it does not, but our change has the paper's
+  direction and is significant; otherwise it *does not hold* (direction disagrees, or not
+  significant). A *no-effect* claim (Table 5's 0.00 %) has no direction: it holds when 0 lies in
+  our CI and does not hold otherwise;
+* an **ordering** claim (A lower / higher than B) *holds* when our difference has the claimed
+  sign and is significant, is *same direction, not significant* when only the sign agrees, and
+  *does not hold* otherwise (a zero difference does not hold);
+* a claim is *not measured* when a configuration it needs is not in the logs (the grid can be
+  partial) or fewer than two experiments are shared;
+* a row of several parts (e.g. "on collisions and cost") does not hold when any part does not
+  hold, else is not measured when any part is not, else gets its weakest part's verdict
+  (holds > holds qualitatively > same direction, not significant).
+
+Fig. 3 (claims 8a, 8b): the sweep is every filtered, variant-free adaptive configuration of the
+cautious profile in-distribution; a budget has *converged to the projection* when its mean
+``projection_share`` >= 0.99 (the rule of :func:`analyze.figures.converged_deltas`); the first
+such budget is the convergence point (the largest budget when none converged, said in the
+detail). 8a is an ordering claim between the smallest budget and the convergence point whose
+sign also requires that no step between consecutive budgets up to convergence increases the cost
+rate significantly; 8b's sign requires that the budget with the lowest mean collision rate comes
+before the convergence point, and its significance is the paired test of that budget against the
+convergence point (the minimum is selected from the same data, so this favours the claim).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from analyze import stats
+from analyze.analysis import Analysis, Settings, find_config
+from analyze.paper import PAPER_BETA, PAPER_DELTA, load_paper, method_label, paper_number
+from analyze.tables import IN_DISTRIBUTION, ZERO_SHOT, mean_sem_text
+
+HOLDS = "holds"
+QUALITATIVE = "holds qualitatively"
+SAME_DIRECTION = "same direction, not significant"
+DOES_NOT_HOLD = "does not hold"
+NOT_MEASURED = "not measured"
+#: from the strongest to the weakest measured verdict
+STRENGTH: tuple[str, ...] = (HOLDS, QUALITATIVE, SAME_DIRECTION, DOES_NOT_HOLD)
+VERDICTS: tuple[str, ...] = (*STRENGTH, NOT_MEASURED)
+ALPHA = 0.05
+CONVERGED_SHARE = 0.99  # analyze.figures.CONVERGED_SHARE (not imported: no matplotlib here)
+FIG3_DELTAS: tuple[float, ...] = (0.01, 0.0316, 0.1, 0.3162, 1.0, 3.162, 10.0)
+COLUMNS: tuple[str, ...] = ("id", "claim", "paper", "ours", "verdict", "detail")
+RULES: tuple[tuple[str, str], ...] = (
+    (HOLDS, "quantitative: the paper's percent change lies in our 95 % bootstrap CI of the "
+            "relative change (no-effect claims: 0 lies in it); ordering: our difference has the "
+            "claimed sign and is significant (paired t-test on shared experiments, p < 0.05)."),
+    (QUALITATIVE, "quantitative: the paper's number is outside our CI, but our change has its "
+                  "direction and is significant."),
+    (SAME_DIRECTION, "ordering: our difference has the claimed sign but is not significant."),
+    (DOES_NOT_HOLD, "the direction disagrees, or (quantitative) the change is not significant, "
+                    "or (no-effect) our CI excludes 0."),
+    (NOT_MEASURED, "a configuration the claim needs is not in the logs, or fewer than two "
+                   "experiments are shared."),
+)
+_MISSING = "—"
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One row of the claims table.
+
+    Attributes:
+        id: ``1a``, ``1b``...
+        claim: the claim in a few words.
+        paper: the paper's number(s).
+        ours: our number(s): mean ± SEM, the relative change with its CI, p-values.
+        verdict: one of VERDICTS.
+        detail: why (machine-written).
+        values: the numbers behind ``ours`` (for the JSON report; NaN where undefined).
+    """
+
+    id: str
+    claim: str
+    paper: str
+    ours: str
+    verdict: str
+    detail: str
+    values: dict[str, float] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The fields as a plain dict."""
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Pick:
+    """A configuration a claim needs: its id (None when not in the logs) and a readable name."""
+
+    config: str | None
+    label: str
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """A treatment against a baseline on one metric, over their shared experiments.
+
+    Attributes:
+        treatment, baseline: the two configurations.
+        metric: the metric column.
+        treatment_values, baseline_values: the paired per-experiment values.
+        n: number of shared experiments.
+        mean_diff: mean of treatment - baseline.
+        p_value: two-sided paired t-test (module docstring for the undefined case).
+        change_pct: relative change of the means [%].
+        ci_lo, ci_hi: bootstrap CI of ``change_pct``.
+    """
+
+    treatment: Pick
+    baseline: Pick
+    metric: str
+    treatment_values: tuple[float, ...]
+    baseline_values: tuple[float, ...]
+    n: int
+    mean_diff: float
+    p_value: float
+    change_pct: float
+    ci_lo: float
+    ci_hi: float
+
+    @property
+    def significant(self) -> bool:
+        """Whether p < ALPHA."""
+        return self.p_value < ALPHA
+
+    def side(self, which: str, scale: float = 1.0) -> str:
+        """``mean ± SEM`` of ``treatment`` or ``baseline`` over the shared experiments."""
+        values = np.asarray(self.treatment_values if which == "treatment" else self.baseline_values)
+        return mean_sem_text(float(values.mean()) * scale, float(stats.sem(values)) * scale)
+
+
+@dataclass(frozen=True)
+class Part:
+    """One tested part of a claim row: its verdict, our numbers and the reason."""
+
+    verdict: str
+    ours: str
+    detail: str
+    values: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Metric:
+    """How a metric is shown: short name, display scale, unit."""
+
+    name: str
+    scale: float
+    unit: str
+
+
+METRICS = {"collision_rate_per_hour": Metric("collisions", 1.0, "hr⁻¹"),
+           "cost_rate_per_hour": Metric("cost", 0.01, "10²·hr⁻¹"),
+           "speed_mps": Metric("speed", 1.0, "m/s")}
+
+
+def _metric(metric: str) -> Metric:
+    return METRICS.get(metric, Metric(metric, 1.0, ""))
+
+
+# ----------------------------------------------------------------------------- numbers
+def relative_changes(treatment: np.ndarray, baseline: np.ndarray) -> np.ndarray:
+    """``100 (t - b) / b`` elementwise; 0 where both are 0, ±inf where only ``b`` is."""
+    t, b = np.asarray(treatment, dtype=np.float64), np.asarray(baseline, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = 100.0 * (t - b) / b
+    return np.where((b == 0) & (t == 0), 0.0, out)
+
+
+def interval(samples: np.ndarray, confidence: float) -> tuple[float, float]:
+    """Percentile interval of bootstrap samples (order statistics, so ±inf is allowed).
+
+    Returns:
+        (low, high); NaN when a sample is NaN or there are none.
+    """
+    if samples.size == 0 or np.isnan(samples).any():
+        return math.nan, math.nan
+    tail = (1.0 - confidence) / 2
+    low, high = np.quantile(samples, [tail, 1.0 - tail], method="inverted_cdf")
+    return float(low), float(high)
+
+
+def _resampled_changes(t: np.ndarray, b: np.ndarray, rng: np.random.Generator,
+                       n_resamples: int) -> np.ndarray:
+    index = rng.integers(0, len(t), size=(n_resamples, len(t)))
+    return relative_changes(t[index].mean(axis=1), b[index].mean(axis=1))
+
+
+def change_ci(t: np.ndarray, b: np.ndarray, settings: Settings) -> tuple[float, float]:
+    """Paired percentile bootstrap CI of the relative change of the means (module docstring)."""
+    if len(t) < 2:
+        return math.nan, math.nan
+    rng = np.random.default_rng(settings.seed)
+    return interval(_resampled_changes(t, b, rng, settings.n_resamples), settings.confidence)
+
+
+def paired_pvalue(t: np.ndarray, b: np.ndarray) -> float:
+    """Two-sided paired t-test p; 1 when all differences are 0, 0 when all equal and non-zero."""
+    result = stats.paired(t, b)
+    if math.isnan(result.t_pvalue) and result.n >= 2:
+        return 1.0 if result.mean_diff == 0 else 0.0
+    return result.t_pvalue
+
+
+def compare(frame: pd.DataFrame, treatment: Pick, baseline: Pick, metric: str,
+            settings: Settings) -> Comparison | str:
+    """Paired comparison of two configurations on one metric column of ``frame``.
+
+    Args:
+        frame: per-experiment values indexed by (config, experiment).
+        treatment, baseline: the configurations.
+        metric: the column.
+        settings: bootstrap settings.
+
+    Returns:
+        The :class:`Comparison`, or why there is none (a reason for "not measured").
+    """
+    present = set(frame.index.get_level_values("config")) if not frame.empty else set()
+    for side in (treatment, baseline):
+        if side.config is None or side.config not in present:
+            return f"not in the logs: {side.label}"
+    a = frame.xs(treatment.config, level="config")[metric]
+    b = frame.xs(baseline.config, level="config")[metric]
+    joined = pd.concat([a, b], axis=1, join="inner", keys=["t", "b"])
+    joined = joined[np.isfinite(joined.to_numpy(dtype=np.float64)).all(axis=1)]
+    if len(joined) < 2:
+        return (f"{len(joined)} shared experiment(s) with a finite {metric} "
+                f"({treatment.label} vs {baseline.label}); two are needed")
+    t, base = joined["t"].to_numpy(dtype=np.float64), joined["b"].to_numpy(dtype=np.float64)
+    low, high = change_ci(t, base, settings)
+    return Comparison(treatment, baseline, metric, tuple(t.tolist()), tuple(base.tolist()),
+                      len(t), float((t - base).mean()), paired_pvalue(t, base),
+                      float(relative_changes(t.mean(), base.mean())), low, high)
+
+
+def change_difference(a: Comparison, b: Comparison, settings: Settings
+                      ) -> tuple[float, float, float]:
+    """``a.change_pct - b.change_pct`` and its bootstrap CI (each pair resampled on its own)."""
+    estimate = a.change_pct - b.change_pct
+    rng = np.random.default_rng(settings.seed)
+    samples = [_resampled_changes(np.asarray(c.treatment_values), np.asarray(c.baseline_values),
+                                  rng, settings.n_resamples) for c in (a, b)]
+    with np.errstate(invalid="ignore"):
+        low, high = interval(samples[0] - samples[1], settings.confidence)
+    return estimate, low, high
+
+
+def sign(value: float) -> int:
+    """-1, 0 or 1 (0 for NaN)."""
+    return 0 if math.isnan(value) or value == 0 else (1 if value > 0 else -1)
+
+
+# ----------------------------------------------------------------------------- text
+def pct(value: float) -> str:
+    """A signed percent with one decimal (``-97.1 %``); "—" for NaN."""
+    if math.isnan(value):
+        return _MISSING
+    return "0.0 %" if round(value, 1) == 0 else f"{value:+.1f} %"
+
+
+def level_text(confidence: float) -> str:
+    """``95 %``."""
+    return f"{100 * confidence:g} %"
+
+
+def ci_text(low: float, high: float, confidence: float) -> str:
+    """``95 % CI [-98.2, -95.0] %``; "CI undefined" for NaN."""
+    if math.isnan(low) or math.isnan(high):
+        return "CI undefined"
+    return f"{level_text(confidence)} CI [{low:+.1f}, {high:+.1f}] %"
+
+
+def p_text(p: float) -> str:
+    """``p = 0.012``, ``p < 0.001``, ``p undefined``."""
+    if math.isnan(p):
+        return "p undefined"
+    return "p < 0.001" if p < 0.001 else f"p = {p:.3f}"
+
+
+def _test_text(c: Comparison) -> str:
+    return f"paired t-test {p_text(c.p_value)}, n = {c.n}"
+
+
+def _direction_word(direction: int) -> str:
+    return {-1: "decrease", 1: "increase"}.get(direction, "change")
+
+
+def _number(value: float, scale: float = 1.0) -> str:
+    return _MISSING if math.isnan(value) else f"{value * scale:.2f}"
+
+
+# ----------------------------------------------------------------------------- verdicts
+def change_verdict(c: Comparison, paper_pct: float, direction: int, confidence: float
+                   ) -> tuple[str, str]:
+    """Verdict and reason of a quantitative claim (``direction`` 0: a no-effect claim)."""
+    level = level_text(confidence)
+    if c.ci_lo <= paper_pct <= c.ci_hi:
+        return HOLDS, f"the paper's {pct(paper_pct)} lies in our {level} CI ({_test_text(c)})"
+    if direction == 0:
+        return DOES_NOT_HOLD, f"our {level} CI excludes the paper's {pct(paper_pct)} " \
+                              f"({_test_text(c)})"
+    if sign(c.mean_diff) != direction:
+        return DOES_NOT_HOLD, f"direction disagrees: ours is {pct(c.change_pct)}, the paper's " \
+                              f"{pct(paper_pct)} ({_test_text(c)})"
+    if c.significant:
+        return QUALITATIVE, f"significant {_direction_word(direction)} ({_test_text(c)}), but " \
+                            f"the paper's {pct(paper_pct)} lies outside our {level} CI"
+    return DOES_NOT_HOLD, f"{_direction_word(direction)} not significant ({_test_text(c)})"
+
+
+def order_verdict(difference: float, significant: bool, direction: int) -> str:
+    """Verdict of an ordering claim: the sign of ``difference`` against ``direction`` (+1 / -1)."""
+    if sign(difference) != direction:
+        return DOES_NOT_HOLD
+    return HOLDS if significant else SAME_DIRECTION
+
+
+def combine(verdicts: Sequence[str]) -> str:
+    """The verdict of a row of several parts (module docstring)."""
+    if DOES_NOT_HOLD in verdicts:
+        return DOES_NOT_HOLD
+    if NOT_MEASURED in verdicts or not verdicts:
+        return NOT_MEASURED
+    return max(verdicts, key=STRENGTH.index)
+
+
+# ----------------------------------------------------------------------------- configurations
+def pick(analysis: Analysis, method: str, env: str, profile: str | None, *, filter: bool = True,
+         delta: float = PAPER_DELTA, beta: float = PAPER_BETA, recorded: bool = False) -> Pick:
+    """The configuration of the paper's tables (``profile`` None: any; ``recorded``: no stand-in).
+
+    Adaptive and fixed use ``delta`` / ``beta``; variants (temperature, sampling) are never used.
+    """
+    attributes: dict[str, object] = {
+        "method": method, "env": env, "filter": filter, "variant": "",
+        "delta": delta if method == "adaptive" else math.nan,
+        "beta": beta if method == "fixed" else math.nan}
+    if profile is not None:
+        attributes["profile"] = profile
+    if recorded:
+        attributes["recosted_from"] = None
+    label = method_label(method, delta if method == "adaptive" else math.nan,
+                         beta if method == "fixed" else math.nan)
+    label += "" if filter else " without filter"
+    label += f", {profile}, {env}" if profile is not None else f", {env}"
+    return Pick(find_config(analysis.configs, **attributes), label)
+
+
+# ----------------------------------------------------------------------------- rows
+def change_row(analysis: Analysis, claim_id: str, text: str, evidence: Comparison | str,
+               paper_pct: float, paper_text: str, direction: int) -> Claim:
+    """A quantitative claim row: our relative change and its CI against the paper's."""
+    if isinstance(evidence, str):
+        return Claim(claim_id, text, paper_text, _MISSING, NOT_MEASURED, evidence)
+    metric = _metric(evidence.metric)
+    confidence = analysis.settings.confidence
+    verdict, detail = change_verdict(evidence, paper_pct, direction, confidence)
+    ours = (f"{pct(evidence.change_pct)}, {ci_text(evidence.ci_lo, evidence.ci_hi, confidence)}"
+            f" ({evidence.side('treatment', metric.scale)} vs "
+            f"{evidence.side('baseline', metric.scale)} {metric.unit})")
+    values = {"change_pct": evidence.change_pct, "ci_lo": evidence.ci_lo,
+              "ci_hi": evidence.ci_hi, "p_value": evidence.p_value, "n": float(evidence.n),
+              "paper_change_pct": paper_pct}
+    return Claim(claim_id, text, paper_text, ours, verdict, detail, values)
+
+
+def order_part(evidence: Comparison | str, direction: int, name: str = "") -> Part:
+    """One ordering test: the sign of treatment - baseline against ``direction``."""
+    prefix = f"{name}: " if name else ""
+    if isinstance(evidence, str):
+        return Part(NOT_MEASURED, f"{prefix}{_MISSING}", f"{prefix}{evidence}")
+    metric = _metric(evidence.metric)
+    verdict = order_verdict(evidence.mean_diff, evidence.significant, direction)
+    relation = "<" if direction < 0 else ">"
+    ours = (f"{prefix}{evidence.side('treatment', metric.scale)} vs "
+            f"{evidence.side('baseline', metric.scale)}")
+    difference = evidence.mean_diff * metric.scale
+    detail = (f"{prefix}claimed {relation}; difference {difference:+.3g}"
+              f" ({_test_text(evidence)})").replace("difference +0 ", "difference 0 ")
+    key = f"{name}." if name else ""
+    return Part(verdict, ours, detail, {f"{key}mean_diff": evidence.mean_diff,
+                                        f"{key}p_value": evidence.p_value,
+                                        f"{key}n": float(evidence.n)})
+
+
+def difference_part(a: Comparison | str, b: Comparison | str, direction: int,
+                    settings: Settings) -> Part:
+    """Ordering of two relative changes: ``a.change_pct - b.change_pct`` against ``direction``."""
+    for evidence in (a, b):
+        if isinstance(evidence, str):
+            return Part(NOT_MEASURED, _MISSING, evidence)
+    assert isinstance(a, Comparison) and isinstance(b, Comparison)
+    estimate, low, high = change_difference(a, b, settings)
+    significant = (low > 0 or high < 0) if not math.isnan(low) else False
+    verdict = order_verdict(estimate, significant, direction)
+    ours = f"{pct(a.change_pct)} vs {pct(b.change_pct)}"
+    detail = (f"claimed difference {'<' if direction < 0 else '>'} 0; difference "
+              f"{estimate:+.1f} points, {ci_text(low, high, settings.confidence)} "
+              f"({'excludes' if significant else 'does not exclude'} 0)")
+    return Part(verdict, ours, detail, {"difference_pct": estimate, "ci_lo": low, "ci_hi": high})
+
+
+def parts_row(claim_id: str, text: str, paper_text: str, parts: Sequence[Part]) -> Claim:
+    """A row of one or more parts (module docstring: :func:`combine`)."""
+    values: dict[str, float] = {}
+    for part in parts:
+        values.update(part.values)
+    return Claim(claim_id, text, paper_text, "; ".join(p.ours for p in parts),
+                 combine([p.verdict for p in parts]), "; ".join(p.detail for p in parts), values)
+
+
+# ----------------------------------------------------------------------------- the claims
+@dataclass(frozen=True)
+class Context:
+    """What every claim function needs."""
+
+    analysis: Analysis
+    paper: pd.DataFrame
+    env_in: str
+    env_zero: str
+
+    def ours(self, env: str) -> str:
+        """Our environment name of the paper's ``env``."""
+        return self.env_in if env == IN_DISTRIBUTION else self.env_zero
+
+    def pick(self, method: str, env: str, profile: str | None = "cautious", **kw: Any) -> Pick:
+        """:func:`pick` in our environment of the paper's ``env``."""
+        return pick(self.analysis, method, self.ours(env), profile, **kw)
+
+    def compare(self, treatment: Pick, baseline: Pick, metric: str,
+                frame: pd.DataFrame | None = None) -> Comparison | str:
+        """:func:`compare` on the per-experiment metrics (or ``frame``)."""
+        frame = self.analysis.per_experiment if frame is None else frame
+        return compare(frame, treatment, baseline, metric, self.analysis.settings)
+
+    def mean(self, table: int, env: str, profile: str, method: str, metric: str) -> float:
+        """A published mean in the report's units (cost per hour)."""
+        value = paper_number(self.paper, table, env, profile, method, metric)[0]
+        return value * (100.0 if metric == "cost_rate_per_hour" else 1.0)
+
+    def published_pair(self, a: tuple[str, str, str], b: tuple[str, str, str], metric: str
+                       ) -> str:
+        """``0.96 vs 33.07``: the published means of two (method, env, profile), as printed."""
+        scale = _metric(metric).scale
+        return " vs ".join(_number(self.mean(_table_of(env), env, profile, method, metric), scale)
+                           for method, env, profile in (a, b))
+
+
+def _table_of(env: str) -> int:
+    return 2 if env == IN_DISTRIBUTION else 3
+
+
+def _reduction_rows(ctx: Context, first: str, env: str, texts: dict[str, str]) -> list[Claim]:
+    """Claims 1 / 7: adaptive and fixed against unsupervised, cautious (collisions, cost)."""
+    rows = []
+    letters = iter("abcd")
+    baseline = ctx.pick("unsupervised", env)
+    for method in ("adaptive", "fixed"):
+        treatment = ctx.pick(method, env)
+        label = method_label(method, PAPER_DELTA, PAPER_BETA)
+        for metric, rounded in texts.items():
+            table = _table_of(env)
+            paper_t = ctx.mean(table, env, "cautious", method, metric)
+            paper_b = ctx.mean(table, env, "cautious", "unsupervised", metric)
+            shown = _metric(metric)
+            paper_pct = float(relative_changes(np.array(paper_t), np.array(paper_b)))
+            rows.append(change_row(
+                ctx.analysis, f"{first}{next(letters)}",
+                f"{env}, cautious: {label} cuts {shown.name} vs unsupervised by {rounded}",
+                ctx.compare(treatment, baseline, metric), paper_pct,
+                f"{pct(paper_pct)} ({_number(paper_b, shown.scale)} → "
+                f"{_number(paper_t, shown.scale)}; text: {rounded})", -1))
+    return rows
+
+
+def _below_rows(ctx: Context, first: str, env: str, profiles: Sequence[str],
+                letters: str) -> list[Claim]:
+    """Claims 2 / 7: naive below unsupervised and filter-only, adaptive below naive."""
+    rows = []
+    names = iter(letters)
+    for profile in profiles:
+        naive, adaptive = ctx.pick("naive", env, profile), ctx.pick("adaptive", env, profile)
+        for treatment, baseline, what in (
+                ("naive", "unsupervised", "naive below unsupervised"),
+                ("naive", "filter", "naive below filter-only"),
+                ("adaptive", "naive", "adaptive below naive (naive underperforms SCPS)")):
+            picks = {"naive": naive, "adaptive": adaptive,
+                     "unsupervised": ctx.pick("unsupervised", env, profile),
+                     "filter": ctx.pick("filter", env, profile)}
+            parts, paper = [], []
+            for metric in ("collision_rate_per_hour", "cost_rate_per_hour"):
+                shown = _metric(metric)
+                parts.append(order_part(ctx.compare(picks[treatment], picks[baseline], metric),
+                                        -1, shown.name))
+                paper.append(f"{shown.name} " + ctx.published_pair(
+                    (treatment, env, profile), (baseline, env, profile), metric))
+            rows.append(parts_row(f"{first}{next(names)}",
+                                  f"{env}, {profile}: {what} on collisions and cost",
+                                  "; ".join(paper), parts))
+    return rows
+
+
+def _order_row(ctx: Context, claim_id: str, text: str, treatment: tuple[str, str, str],
+               baseline: tuple[str, str, str], metric: str, direction: int) -> Claim:
+    """A one-part ordering row of two Table 2/3 configurations given as (method, env, profile)."""
+    shown = _metric(metric)
+    a, b = ctx.pick(treatment[0], treatment[1], treatment[2]), \
+        ctx.pick(baseline[0], baseline[1], baseline[2])
+    paper = f"{ctx.published_pair(treatment, baseline, metric)} {shown.unit}"
+    return parts_row(claim_id, text, paper, [order_part(ctx.compare(a, b, metric), direction)])
+
+
+def claims_1(ctx: Context) -> list[Claim]:
+    """In-distribution, cautious: SCPS cuts collisions ~97 % and cost >= 89 %."""
+    return _reduction_rows(ctx, "1", IN_DISTRIBUTION, {"collision_rate_per_hour": "~97 %",
+                                                      "cost_rate_per_hour": "≥ 89 %"})
+
+
+def claims_2(ctx: Context) -> list[Claim]:
+    """In-distribution: naive improves over the baselines but underperforms SCPS."""
+    return _below_rows(ctx, "2", IN_DISTRIBUTION, ("cautious", "efficient"), "abcdef")
+
+
+def claims_3(ctx: Context) -> list[Claim]:
+    """In-distribution, cautious: projection has lower cost but higher collisions than adaptive."""
+    where = IN_DISTRIBUTION
+    return [
+        _order_row(ctx, "3a", f"{where}, cautious: projection has a lower cost rate than adaptive",
+                   ("projection", where, "cautious"), ("adaptive", where, "cautious"),
+                   "cost_rate_per_hour", -1),
+        _order_row(ctx, "3b", f"{where}, cautious: projection has a (slightly) higher collision "
+                   "rate than adaptive", ("projection", where, "cautious"),
+                   ("adaptive", where, "cautious"), "collision_rate_per_hour", 1)]
+
+
+def claims_4(ctx: Context) -> list[Claim]:
+    """In-distribution: the filter alone only marginally improves safety."""
+    metric, env = "collision_rate_per_hour", IN_DISTRIBUTION
+    paper_t, paper_b = (ctx.mean(2, env, "cautious", m, metric) for m in ("filter", "unsupervised"))
+    paper_pct = float(relative_changes(np.array(paper_t), np.array(paper_b)))
+    evidence = ctx.compare(ctx.pick("filter", env), ctx.pick("unsupervised", env), metric)
+    return [change_row(ctx.analysis, "4", f"{env}: filter-only only marginally cuts collisions "
+                       "vs unsupervised", evidence, paper_pct,
+                       f"{pct(paper_pct)} ({paper_b:.2f} → {paper_t:.2f})", -1)]
+
+
+def claims_5(ctx: Context) -> list[Claim]:
+    """Profiles: cautious has fewer collisions, efficient drives faster (adaptive)."""
+    env = IN_DISTRIBUTION
+    cautious, efficient = ("adaptive", env, "cautious"), ("adaptive", env, "efficient")
+    return [
+        _order_row(ctx, "5a", f"{env}, adaptive: cautious has a lower collision rate than "
+                   "efficient", cautious, efficient, "collision_rate_per_hour", -1),
+        _order_row(ctx, "5b", f"{env}, adaptive: efficient keeps higher speeds than cautious",
+                   efficient, cautious, "speed_mps", 1)]
+
+
+def _action_frame(analysis: Analysis) -> pd.DataFrame:
+    """The Fig. 2 action rates plus ``SLOWER_OR_LANE_CHANGE``."""
+    rates = analysis.action_rates
+    if rates.empty:
+        return rates
+    return rates.assign(SLOWER_OR_LANE_CHANGE=rates[["SLOWER", "LANE_LEFT", "LANE_RIGHT"]]
+                        .sum(axis=1, min_count=3))
+
+
+def claims_6(ctx: Context) -> list[Claim]:
+    """Fig. 2: action selection with TTC < 3 s (adaptive, delta 0.1, against unsupervised)."""
+    env = IN_DISTRIBUTION
+    frame = _action_frame(ctx.analysis)
+    unsupervised = ctx.pick("unsupervised", env, None, recorded=True)
+    cautious, efficient = (ctx.pick("adaptive", env, p) for p in ("cautious", "efficient"))
+    paper = "higher (Fig. 2, no values published)"
+    tests = (("6a", "cautious: SCPS picks SLOWER more often than unsupervised", cautious,
+              unsupervised, "SLOWER"),
+             ("6b", "efficient: SCPS picks SLOWER more often than unsupervised", efficient,
+              unsupervised, "SLOWER"),
+             ("6c", "efficient favours FASTER more than cautious", efficient, cautious, "FASTER"),
+             ("6d", "efficient favours IDLE more than cautious", efficient, cautious, "IDLE"),
+             ("6e", "cautious picks SLOWER or a lane change more than efficient", cautious,
+              efficient, "SLOWER_OR_LANE_CHANGE"))
+    return [parts_row(claim_id, f"{env}, TTC < 3 s: {text}", paper,
+                      [order_part(ctx.compare(a, b, column, frame), 1, f"{column} rate")])
+            for claim_id, text, a, b, column in tests]
+
+
+def claims_7(ctx: Context) -> list[Claim]:
+    """Zero-shot, cautious: SCPS cuts collisions ~99 % and cost >= 82 %; filter matters more;
+    naive improves over the baselines but underperforms SCPS."""
+    rows = _reduction_rows(ctx, "7", ZERO_SHOT, {"collision_rate_per_hour": "~99 %",
+                                                "cost_rate_per_hour": "≥ 82 %"})
+    metric = "collision_rate_per_hour"
+    changes = {env: ctx.compare(ctx.pick("filter", env), ctx.pick("unsupervised", env), metric)
+               for env in (ZERO_SHOT, IN_DISTRIBUTION)}
+    paper = {env: float(relative_changes(np.array(ctx.mean(_table_of(env), env, "cautious",
+                                                           "filter", metric)),
+                                         np.array(ctx.mean(_table_of(env), env, "cautious",
+                                                           "unsupervised", metric))))
+             for env in changes}
+    rows.append(parts_row(
+        "7e", "cautious: filter-only cuts collisions vs unsupervised more zero-shot than "
+              "in-distribution", f"{pct(paper[ZERO_SHOT])} vs {pct(paper[IN_DISTRIBUTION])}",
+        [difference_part(changes[ZERO_SHOT], changes[IN_DISTRIBUTION], -1,
+                         ctx.analysis.settings)]))
+    return rows + _below_rows(ctx, "7", ZERO_SHOT, ("cautious",), "fgh")
+
+
+def _sweep(ctx: Context) -> dict[float, str]:
+    """Fig. 3's budgets: delta -> filtered, variant-free adaptive cautious in-distribution config."""
+    configs = ctx.analysis.configs
+    chosen = configs[(configs["method"] == "adaptive") & (configs["env"] == ctx.env_in)
+                     & (configs["profile"] == "cautious") & configs["filter"].astype(bool)
+                     & (configs["variant"] == "")]
+    return {float(row["delta"]): str(config) for config, row in sorted(
+        chosen.iterrows(), key=lambda item: float(item[1]["delta"]))}
+
+
+def _convergence(ctx: Context, sweep: dict[float, str]) -> tuple[float, str]:
+    """The first budget converged to the projection (else the largest) and a sentence."""
+    converged = [d for d, c in sweep.items()
+                 if ctx.analysis.stat(c, "projection_share") >= CONVERGED_SHARE]
+    if converged:
+        return converged[0], f"converged to the projection from δ = {converged[0]:g} " \
+                             f"(projection share ≥ {CONVERGED_SHARE:g})"
+    largest = max(sweep)
+    return largest, f"no budget converged (projection share < {CONVERGED_SHARE:g}); the " \
+                    f"largest, δ = {largest:g}, stands in"
+
+
+def claims_8(ctx: Context) -> list[Claim]:
+    """Fig. 3: the cost rate falls with delta up to convergence; collisions are lowest before."""
+    sweep = _sweep(ctx)
+    text_a = "Fig. 3 (cautious, in-distribution): the cost rate decreases as δ grows until " \
+             "adaptive converges to the projection"
+    text_b = "Fig. 3: the collision rate is lowest at a δ before that convergence"
+    paper = "Fig. 3 (no values published)"
+    missing = [f"{d:g}" for d in FIG3_DELTAS if not any(math.isclose(d, s, rel_tol=1e-3)
+                                                          for s in sweep)]
+    note = f"; budgets of the paper not in the logs: {', '.join(missing)}" if missing else ""
+    if len(sweep) < 2:
+        reason = f"{len(sweep)} adaptive budget(s) in the logs; two are needed{note}"
+        return [Claim("8a", text_a, paper, _MISSING, NOT_MEASURED, reason),
+                Claim("8b", text_b, paper, _MISSING, NOT_MEASURED, reason)]
+    end, sentence = _convergence(ctx, sweep)
+    return [_sweep_cost_row(ctx, sweep, end, text_a, paper, sentence + note),
+            _sweep_collision_row(ctx, sweep, end, text_b, paper, sentence + note)]
+
+
+def _sweep_pick(sweep: dict[float, str], delta: float) -> Pick:
+    return Pick(sweep[delta], f"Adaptive (δ = {delta:g}), cautious")
+
+
+def _sweep_cost_row(ctx: Context, sweep: dict[float, str], end: float, text: str, paper: str,
+                    sentence: str) -> Claim:
+    metric = "cost_rate_per_hour"
+    deltas = [d for d in sweep if d <= end]
+    if len(deltas) < 2:
+        return Claim("8a", text, paper, _MISSING, NOT_MEASURED,
+                     f"{sentence}; no smaller budget to compare with")
+    means = " → ".join(_number(ctx.analysis.stat(sweep[d], metric), 0.01) for d in deltas)
+    rises = []
+    for low, high in zip(deltas, deltas[1:], strict=False):
+        step = ctx.compare(_sweep_pick(sweep, high), _sweep_pick(sweep, low), metric)
+        if isinstance(step, Comparison) and step.mean_diff > 0 and step.significant:
+            rises.append(f"{low:g} → {high:g} ({p_text(step.p_value)})")
+    part = order_part(ctx.compare(_sweep_pick(sweep, deltas[-1]), _sweep_pick(sweep, deltas[0]),
+                                  metric), -1, f"δ = {deltas[-1]:g} vs {deltas[0]:g}")
+    verdict = DOES_NOT_HOLD if rises and part.verdict != NOT_MEASURED else part.verdict
+    detail = f"{part.detail}; significant rises: {', '.join(rises) or 'none'}; {sentence}"
+    return Claim("8a", text, paper, f"cost (10²·hr⁻¹) over δ = "
+                 f"{', '.join(f'{d:g}' for d in deltas)}: {means}", verdict, detail,
+                 {**part.values, "converged_delta": end})
+
+
+def _sweep_collision_row(ctx: Context, sweep: dict[float, str], end: float, text: str,
+                         paper: str, sentence: str) -> Claim:
+    metric = "collision_rate_per_hour"
+    means = {d: ctx.analysis.stat(c, metric) for d, c in sweep.items()}
+    best = min((d for d in means if not math.isnan(means[d])), key=lambda d: (means[d], d))
+    shown = ", ".join(f"{d:g}: {_number(m)}" for d, m in means.items())
+    ours = f"collisions (hr⁻¹) by δ: {shown}; lowest at δ = {best:g}"
+    if best >= end:
+        return Claim("8b", text, paper, ours, DOES_NOT_HOLD,
+                     f"the lowest mean collision rate is at δ = {best:g}, not before δ = "
+                     f"{end:g}; {sentence}", {"argmin_delta": best, "converged_delta": end})
+    part = order_part(ctx.compare(_sweep_pick(sweep, best), _sweep_pick(sweep, end), metric), -1,
+                      f"δ = {best:g} vs {end:g}")
+    return Claim("8b", text, paper, ours, part.verdict, f"{part.detail}; {sentence}",
+                 {**part.values, "argmin_delta": best, "converged_delta": end})
+
+
+def claims_9(ctx: Context) -> list[Claim]:
+    """Table 5: removing the filter (cautious, collision rate)."""
+    metric = "collision_rate_per_hour"
+
+    def ablation(method: str, env: str) -> Comparison | str:
+        return ctx.compare(ctx.pick(method, env, filter=False), ctx.pick(method, env), metric)
+
+    def published(method: str, env: str) -> float:
+        return paper_number(ctx.paper, 5, env, "cautious", method, "collision_rate_change_pct")[0]
+
+    rows = []
+    for claim_id, method, env, text, direction in (
+            ("9a", "naive", IN_DISTRIBUTION, "significantly increases collisions for naive", 1),
+            ("9b", "adaptive", IN_DISTRIBUTION, "has negligible impact on adaptive", 0),
+            ("9c", "fixed", IN_DISTRIBUTION, "has negligible impact on fixed", 0),
+            ("9d", "adaptive", ZERO_SHOT, "increases collisions for adaptive", 1)):
+        paper = published(method, env)
+        rows.append(change_row(ctx.analysis, claim_id, f"{env}, cautious: removing the filter "
+                               f"{text}", ablation(method, env), paper,
+                               f"{pct(paper)} (Table 5)", direction))
+    adaptive, fixed = published("adaptive", ZERO_SHOT), published("fixed", ZERO_SHOT)
+    rows.append(parts_row(
+        "9e", f"{ZERO_SHOT}, cautious: removing the filter increases collisions more for "
+              "adaptive than for fixed", f"{pct(adaptive)} vs {pct(fixed)} (Table 5)",
+        [difference_part(ablation("adaptive", ZERO_SHOT), ablation("fixed", ZERO_SHOT), 1,
+                         ctx.analysis.settings)]))
+    return rows
+
+
+CLAIM_GROUPS = (claims_1, claims_2, claims_3, claims_4, claims_5, claims_6, claims_7, claims_8,
+                claims_9)
+
+
+def check_claims(analysis: Analysis, paper: pd.DataFrame | None = None, *,
+                 env_in: str = IN_DISTRIBUTION, env_zero: str = ZERO_SHOT) -> list[Claim]:
+    """Every claim row (module docstring), in the paper's order.
+
+    Args:
+        analysis: the analysis.
+        paper: the published values (default :func:`analyze.paper.load_paper`).
+        env_in, env_zero: our environment names of the in-distribution / zero-shot runs.
+
+    Returns:
+        The rows ``1a`` ... ``9e``; deterministic for given logs and settings.
+    """
+    ctx = Context(analysis, load_paper() if paper is None else paper, env_in, env_zero)
+    return [row for group in CLAIM_GROUPS for row in group(ctx)]
+
+
+# ----------------------------------------------------------------------------- rendering
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def tally(claims: Sequence[Claim]) -> dict[str, int]:
+    """How many rows got each verdict (every verdict listed, in VERDICTS order)."""
+    return {v: sum(c.verdict == v for c in claims) for v in VERDICTS}
+
+
+def to_markdown(claims: Sequence[Claim]) -> str:
+    """A Markdown table of the claims, a tally of the verdicts and one line per verdict rule."""
+    lines = ["**The paper's claims against our results**", "",
+             "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    for claim in claims:
+        row = [claim.id, claim.claim, claim.paper, claim.ours, f"**{claim.verdict}**",
+               claim.detail]
+        lines.append("| " + " | ".join(_cell(c) for c in row) + " |")
+    counts = ", ".join(f"{verdict}: {n}" for verdict, n in tally(claims).items())
+    lines += ["", f"*Verdicts: {counts}.*", "", "Verdict rules:", ""]
+    lines += [f"* **{verdict}**: {rule}" for verdict, rule in RULES]
+    lines += ["", "*Comparisons are paired on shared experiments; relative changes are "
+                  "100 (treatment − baseline) / baseline of the means; cost rates in 10²·hr⁻¹ "
+                  "(as the tables). See analyze/claims.py for the exact rules.*"]
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(claims: Sequence[Claim]) -> str:
+    """CSV with the COLUMNS, one row per claim."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(COLUMNS)
+    for claim in claims:
+        writer.writerow([getattr(claim, name) for name in COLUMNS])
+    return buffer.getvalue()

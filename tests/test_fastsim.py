@@ -1,0 +1,154 @@
+"""``record.fastsim`` must not change any simulation result, bit for bit."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
+
+from record import fastsim
+from record.envs import IN_DISTRIBUTION, ZERO_SHOT, make_env
+
+STEPS = 8
+SEEDS = (3, 11)
+
+
+@pytest.fixture(autouse=True)
+def _unpatched() -> Iterator[None]:
+    fastsim.uninstall()
+    yield
+    fastsim.uninstall()
+
+
+def _vehicles(env: Any) -> list[tuple[Any, ...]]:
+    """Every vehicle's state: position, speed, heading, lane, target lane, crashed, last command."""
+    return [
+        (
+            v.position.copy(),
+            np.float64(v.speed),
+            np.float64(v.heading),
+            v.lane_index,
+            getattr(v, "target_lane_index", None),
+            v.crashed,
+            np.array([v.action.get("steering", np.nan), v.action.get("acceleration", np.nan)], dtype=float),
+        )
+        for v in env.unwrapped.road.vehicles
+    ]
+
+
+def _rollout(config: dict[str, Any], seed: int, patched: bool) -> list[dict[str, Any]]:
+    """Reset with ``seed`` and take STEPS seeded random actions; the record after each."""
+    env = make_env(config, fast_sim=patched)
+    assert fastsim.installed() == patched
+    obs, _ = env.reset(seed=seed)
+    actions = np.random.default_rng(seed).integers(env.action_space.n, size=STEPS)
+    records = [{"obs": obs, "vehicles": _vehicles(env)}]
+    for action in actions:
+        obs, reward, terminated, truncated, info = env.step(int(action))
+        records.append(
+            {
+                "obs": obs,
+                "reward": np.float64(reward),
+                "done": (terminated, truncated, info["crashed"]),
+                "vehicles": _vehicles(env),
+            }
+        )
+        if terminated or truncated:
+            break
+    env.close()
+    return records
+
+
+def _assert_same(expected: Any, actual: Any) -> None:
+    """Exact equality of nested records (arrays: same shape, dtype and values, NaN == NaN)."""
+    if isinstance(expected, dict):
+        assert expected.keys() == actual.keys()
+        for key in expected:
+            _assert_same(expected[key], actual[key])
+    elif isinstance(expected, list | tuple) and not isinstance(expected, str):
+        assert type(expected) is type(actual) and len(expected) == len(actual)
+        for e, a in zip(expected, actual, strict=True):
+            _assert_same(e, a)
+    elif isinstance(expected, np.ndarray | np.floating | float):
+        e, a = np.asarray(expected), np.asarray(actual)
+        assert e.dtype == a.dtype and np.array_equal(e, a, equal_nan=True), (expected, actual)
+    else:
+        assert expected == actual
+
+
+@pytest.mark.parametrize("config", [IN_DISTRIBUTION, ZERO_SHOT], ids=["in-distribution", "zero-shot"])
+@pytest.mark.parametrize("seed", SEEDS)
+def test_rollouts_are_bit_identical(config: dict[str, Any], seed: int) -> None:
+    plain = _rollout(config, seed, patched=False)
+    fast = _rollout(config, seed, patched=True)
+    assert len(plain) == len(fast) > 1
+    _assert_same(plain, fast)
+
+
+def _tie_road(angle: float) -> Road:
+    """A 3-lane road with exact ties: shared coordinates, a duplicate position, lane edges."""
+    road = Road(RoadNetwork.straight_road_network(3, angle=angle), np_random=np.random.RandomState(0))
+    lane_points = [(50.0, 0), (50.0, 0), (50.0, 1), (60.0, 0), (40.0, 0), (40.0, 2), (60.0, 1), (55.0, 1)]
+    for x, lane_id in lane_points:
+        lane = road.network.get_lane(("0", "1", lane_id))
+        road.vehicles.append(IDMVehicle(road, lane.position(x, 0.0), lane.heading, 20.0))
+    for x, y in [(52.0, 2.0), (52.0, 5.0), (45.0, 3.0), (-4.0, 0.0), (10_004.0, 8.0), (70.0, -1.0)]:
+        road.vehicles.append(IDMVehicle(road, np.array([x, y]), 0.0, 20.0))  # between/off lanes
+    return road
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.3], ids=["axis-aligned", "rotated-fallback"])
+def test_neighbours_and_closest_lane_match_on_ties(angle: float) -> None:
+    road = _tie_road(angle)
+    lanes = [("0", "1", i) for i in range(3)]
+    probes = [(v.position, v.heading) for v in road.vehicles] + [(np.array([5.0, 6.0]), None)]
+
+    def query() -> list[Any]:
+        neighbours = [road.neighbour_vehicles(v, lane) for v in road.vehicles for lane in [None, *lanes]]
+        closest = [road.network.get_closest_lane_index(p, h) for p, h in probes]
+        return [tuple(map(id, pair)) for pair in neighbours] + closest
+
+    expected = query()
+    fastsim.install()
+    assert query() == expected
+
+
+def test_make_env_installs_unless_disabled(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("SCPS_FASTSIM", raising=False)
+    make_env(IN_DISTRIBUTION).close()
+    assert fastsim.installed()
+    monkeypatch.setenv("SCPS_FASTSIM", "0")
+    make_env(IN_DISTRIBUTION).close()
+    assert not fastsim.installed()
+
+
+def test_install_is_idempotent_and_uninstall_restores() -> None:
+    originals = {
+        (cls, name): cls.__dict__[name]
+        for cls, name in [
+            (Road, "neighbour_vehicles"),
+            (Road, "act"),
+            (Road, "step"),
+            (RoadNetwork, "get_closest_lane_index"),
+            (ControlledVehicle, "steering_control"),
+            (IDMVehicle, "act"),
+            (IDMVehicle, "acceleration"),
+        ]
+    }
+    assert not fastsim.installed()
+    fastsim.install()
+    patched = {key: key[0].__dict__[key[1]] for key in originals}
+    assert all(patched[key] is not originals[key] for key in originals)
+    fastsim.install()
+    assert fastsim.installed()
+    assert all(key[0].__dict__[key[1]] is patched[key] for key in originals)
+    fastsim.uninstall()
+    assert not fastsim.installed()
+    assert all(key[0].__dict__[key[1]] is originals[key] for key in originals)
+    fastsim.uninstall()
+    assert all(key[0].__dict__[key[1]] is originals[key] for key in originals)
