@@ -218,10 +218,18 @@ def breakdown_inputs(analysis: Analysis) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- saving
+#: savefig metadata of the PNG and the PDF: no dates (the PDF's CreationDate is otherwise now)
+PNG_PDF_METADATA: tuple[dict[str, None], dict[str, None]] = ({}, {"CreationDate": None})
+
+
 def save(fig: Figure, directory: Path, name: str) -> list[Path]:
-    """Write ``<directory>/<name>.png`` (150 dpi) and ``.pdf``; returns the paths."""
+    """Write ``<directory>/<name>.png`` (150 dpi) and ``.pdf``; returns the paths.
+
+    The files carry no creation date, so the same figure gives the same bytes (with the same
+    matplotlib): committed figures can be checked against regenerated ones.
+    """
     directory.mkdir(parents=True, exist_ok=True)
     paths = [directory / f"{name}.png", directory / f"{name}.pdf"]
-    for path in paths:
-        fig.savefig(path, dpi=150)
+    for path, metadata in zip(paths, PNG_PDF_METADATA, strict=True):
+        fig.savefig(path, dpi=150, metadata=metadata)
     return paths

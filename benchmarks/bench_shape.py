@@ -9,7 +9,7 @@ action violates. Prints states/s of the batched adaptive path (on the threads th
 ``scps.shaping.shaping_threads`` picks, and on one thread) and of two per-state brentq
 implementations on the first M of the same states: the plain-Python ``math`` reference of the
 tests (``tests/shaping_reference.py``) and a numpy-per-state one written the usual way; each the
-best of R runs; the ratios; and the batched throughput of every method. No assertions.
+best of R interleaved runs; the ratios; and the batched throughput of every method. No assertions.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
-from timing import best_time_s  # noqa: E402  (benchmarks/timing.py)
+from timing import best_time_s, best_times_interleaved  # noqa: E402  (benchmarks/timing.py)
 
 from scps.shaping import METHODS, Branch, ShapeResult, shape, shaping_threads
 
@@ -128,17 +128,20 @@ def main(argv: list[str] | None = None) -> None:
 
     print(f"adaptive branch mix (delta 0.1): {branch_mix(np.asarray(run('adaptive').branch))}")
     threads = shaping_threads()
-    batched_rate = args.n / best_time_s(lambda: run("adaptive"), args.repeats)
-    with single_thread():
-        single_rate = args.n / best_time_s(lambda: run("adaptive"), args.repeats)
     m = args.reference_n
-    reference = best_time_s(
-        lambda: reference_shape(probs[:m], cost[:m], violation[:m], "adaptive"), args.repeats
-    )
-    reference_rate = m / reference
-    plain = best_time_s(lambda: numpy_per_state_adaptive(probs[:m], cost[:m], violation[:m]),
-                        args.repeats)
-    plain_rate = m / plain
+
+    def one_thread() -> None:
+        with single_thread():
+            run("adaptive")
+
+    seconds = best_times_interleaved({
+        "batched": lambda: run("adaptive"),
+        "single": one_thread,
+        "reference": lambda: reference_shape(probs[:m], cost[:m], violation[:m], "adaptive"),
+        "plain": lambda: numpy_per_state_adaptive(probs[:m], cost[:m], violation[:m]),
+    }, args.repeats)
+    batched_rate, single_rate = args.n / seconds["batched"], args.n / seconds["single"]
+    reference_rate, plain_rate = m / seconds["reference"], m / seconds["plain"]
     print(f"batched adaptive : {batched_rate:12,.0f} states/s  (N={args.n:,}, {threads} "
           f"thread(s), best of {args.repeats})")
     print(f"  one thread     : {single_rate:12,.0f} states/s  (SCPS_THREADS=1)")

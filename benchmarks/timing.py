@@ -14,3 +14,15 @@ def best_time_s(func: Callable[[], object], repeats: int) -> float:
         func()
         best = min(best, time.perf_counter() - start)
     return best
+
+
+def best_times_interleaved(funcs: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Smallest wall-clock time of each function [s], the functions called in turn ``repeats``
+    times (A B C A B C ...), so that a slow phase of the machine hits all of them alike."""
+    best = dict.fromkeys(funcs, float("inf"))
+    for _ in range(repeats):
+        for name, func in funcs.items():
+            start = time.perf_counter()
+            func()
+            best[name] = min(best[name], time.perf_counter() - start)
+    return best
