@@ -9,8 +9,9 @@
 2. Grid: the paper's grid (``record.grid.paper_grid``: 30 configurations x 5 experiments x 100
    episodes, ~300k steps, 150 files) synthesised by copying random template episodes under new
    metadata (``analyze.synth.write_raw_log``: LogWriter's record layout, nothing re-encoded),
-   then ``python -m scps.cli analyze DIR --tables --figures --json --paper`` timed as a
-   subprocess (Python start-up and imports included; wall and CPU time) and in-process by stage.
+   loaded as one directory by ``analyze.load`` (steps/s, against the plain mcap decoding), then
+   ``python -m scps.cli analyze DIR --tables --figures --json --paper`` timed as a subprocess
+   (Python start-up and imports included; wall and CPU time) and in-process by stage.
 
 Wall times depend on what else runs on the machine; the CPU times printed next to them do not.
 
@@ -129,12 +130,25 @@ def loading(directory: Path, logs: list[Path]) -> None:
         load_speed(path, f"recorded {path.name}")
 
 
+def load_directory(logs: Path, steps: int) -> None:
+    """Steps/s of ``analyze.load`` on a whole directory of logs (no re-costing), best of 3,
+    against one pass of the plain mcap decoding over the same files."""
+    from analyze.load import load
+
+    ours = best_of(lambda: load([logs]), repeats=3)
+    plain = best_of(lambda: sum(plain_mcap(path) for path in sorted(logs.rglob("*.mcap"))),
+                    repeats=1)
+    print(f"load, the grid directory ({steps:,} steps): analyze.load {steps / ours:,.0f} steps/s; "
+          f"plain mcap + FromString {steps / plain:,.0f} steps/s (ratio {plain / ours:.2f}x)")
+
+
 def grid(directory: Path, episodes: int, experiments: int) -> None:
     """Benchmark 2 (module docstring)."""
     start = time.perf_counter()
     files, steps = paper_grid_logs(directory, episodes, experiments)
     print(f"grid: {files} files, {steps:,} steps (synthesised or reused in "
           f"{time.perf_counter() - start:.1f} s)")
+    load_directory(directory / "grid", steps)
     out = directory / "out"
     command = [sys.executable, "-m", "scps.cli", "analyze", str(directory / "grid"),
                "--tables", str(out / "tables"), "--figures", str(out / "figures"),
