@@ -15,11 +15,16 @@ configurations), over the per-experiment metrics (:attr:`Analysis.per_experiment
   paper's 5 experiments); when every difference is equal the t statistic is undefined and p is
   taken as 1 (all differences 0) or 0 (all equal and non-zero);
 * *relative change* = ``100 (mean treatment - mean baseline) / mean baseline`` (0 when both
-  means are 0, ±inf when only the baseline's is), with a seeded percentile bootstrap CI
-  resampling the shared experiments in pairs (the analysis' confidence, resamples and seed);
-* a difference of two relative changes (claims 7e, 9e) has a CI resampling each pair's
-  experiments independently (conservative when they are the same experiments); it is
-  significant when that CI excludes 0;
+  means are 0, ±inf when only the baseline's is), with the paired t confidence interval of the
+  mean difference (mean ± t quantile x SEM of the per-experiment differences, n - 1 degrees of
+  freedom) divided by the baseline's mean: the interval of the same test that decides
+  significance, so a change is significant exactly when its CI excludes 0 (a percentile
+  bootstrap over 5 experiments is much narrower than its nominal level, and could exclude 0
+  for a change the t-test finds insignificant);
+* a difference of two relative changes (claims 7e, 9e) has a seeded percentile bootstrap CI
+  resampling each pair's experiments independently (the analysis' confidence, resamples and
+  seed; conservative when they are the same experiments); it is significant when that CI
+  excludes 0;
 * the paper's relative changes are computed from its table means (Tables 2, 3) or read from
   Table 5; its text's rounded figure ("~97 %", ">= 89 %") is shown next to them.
 
@@ -61,6 +66,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy import stats as scipy_stats
 
 from analyze import stats
 from analyze.analysis import Analysis, Settings, find_config
@@ -80,7 +86,7 @@ CONVERGED_SHARE = 0.99  # analyze.figures.CONVERGED_SHARE (not imported: no matp
 FIG3_DELTAS: tuple[float, ...] = (0.01, 0.0316, 0.1, 0.3162, 1.0, 3.162, 10.0)
 COLUMNS: tuple[str, ...] = ("id", "claim", "paper", "ours", "verdict", "detail")
 RULES: tuple[tuple[str, str], ...] = (
-    (HOLDS, "quantitative: the paper's percent change lies in our 95 % bootstrap CI of the "
+    (HOLDS, "quantitative: the paper's percent change lies in our 95 % paired t CI of the "
             "relative change (no-effect claims: 0 lies in it); ordering: our difference has the "
             "claimed sign and is significant (paired t-test on shared experiments, p < 0.05)."),
     (QUALITATIVE, "quantitative: the paper's number is outside our CI, but our change has its "
@@ -141,7 +147,7 @@ class Comparison:
         mean_diff: mean of treatment - baseline.
         p_value: two-sided paired t-test (module docstring for the undefined case).
         change_pct: relative change of the means [%].
-        ci_lo, ci_hi: bootstrap CI of ``change_pct``.
+        ci_lo, ci_hi: paired t CI of ``change_pct`` (:func:`change_ci`).
     """
 
     treatment: Pick
@@ -224,11 +230,24 @@ def _resampled_changes(t: np.ndarray, b: np.ndarray, rng: np.random.Generator,
 
 
 def change_ci(t: np.ndarray, b: np.ndarray, settings: Settings) -> tuple[float, float]:
-    """Paired percentile bootstrap CI of the relative change of the means (module docstring)."""
+    """Paired t CI of the relative change of the means (module docstring).
+
+    Args:
+        t, b: (n,) per-experiment values of the treatment and the baseline, paired.
+        settings: the confidence level.
+
+    Returns:
+        (low, high) in percent; NaN with fewer than two pairs.
+    """
     if len(t) < 2:
         return math.nan, math.nan
-    rng = np.random.default_rng(settings.seed)
-    return interval(_resampled_changes(t, b, rng, settings.n_resamples), settings.confidence)
+    differences = t - b
+    half = float(scipy_stats.t.ppf(0.5 + settings.confidence / 2, len(t) - 1)
+                 * differences.std(ddof=1) / math.sqrt(len(t)))
+    mean, base = float(differences.mean()), float(b.mean())
+    low, high = relative_changes(np.array([base + mean - half, base + mean + half]),
+                                 np.array([base, base]))
+    return float(low), float(high)
 
 
 def paired_pvalue(t: np.ndarray, b: np.ndarray) -> float:

@@ -335,3 +335,26 @@ def test_cli_writes_claims_with_paper(tmp_path: Path) -> None:
         "id,claim,paper,ours,verdict,detail\n")
     report = json.loads((tmp_path / "report.json").read_text(encoding="utf-8"))
     assert report["claims"][0]["id"] == "1a"
+
+
+def test_change_ci_is_the_paired_t_interval() -> None:
+    """Hand-computed: differences (1, 2, 3) on a baseline mean of 10: mean 2, SEM 1/sqrt(3),
+    t(0.975, 2) = 4.302653; and 0 lies in the CI exactly when the paired t-test is not
+    significant."""
+    from scipy import stats as scipy_stats
+
+    from analyze.analysis import Settings
+    from analyze.claims import change_ci, paired_pvalue
+
+    t, b = np.array([11.0, 12.0, 13.0]), np.array([10.0, 10.0, 10.0])
+    half = 4.302652729911275 / np.sqrt(3.0)
+    low, high = change_ci(t, b, Settings())
+    assert low == pytest.approx(10.0 * (2.0 - half)) and high == pytest.approx(10.0 * (2.0 + half))
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        base = rng.uniform(5, 10, size=5)
+        treated = base + rng.normal(rng.uniform(-2, 2), 1.0, size=5)
+        low, high = change_ci(treated, base, Settings())
+        assert (low <= 0.0 <= high) == (paired_pvalue(treated, base) >= 0.05)
+        assert paired_pvalue(treated, base) == pytest.approx(
+            scipy_stats.ttest_rel(treated, base).pvalue)
