@@ -17,7 +17,8 @@ configurations), over the per-experiment metrics (:attr:`Analysis.per_experiment
 * *relative change* = ``100 (mean treatment - mean baseline) / mean baseline`` (0 when both
   means are 0, ±inf when only the baseline's is), with the paired t confidence interval of the
   mean difference (mean ± t quantile x SEM of the per-experiment differences, n - 1 degrees of
-  freedom) divided by the baseline's mean: the interval of the same test that decides
+  freedom) divided by the baseline's mean (its low end at most -100 % for non-negative
+  metrics): the interval of the same test that decides
   significance, so a change is significant exactly when its CI excludes 0 (a percentile
   bootstrap over 5 experiments is much narrower than its nominal level, and could exclude 0
   for a change the t-test finds insignificant);
@@ -247,6 +248,8 @@ def change_ci(t: np.ndarray, b: np.ndarray, settings: Settings) -> tuple[float, 
     mean, base = float(differences.mean()), float(b.mean())
     low, high = relative_changes(np.array([base + mean - half, base + mean + half]),
                                  np.array([base, base]))
+    if (t >= 0).all() and (b >= 0).all() and base > 0:
+        low = max(low, -100.0)  # a rate, speed or share cannot fall by more than all of it
     return float(low), float(high)
 
 

@@ -358,3 +358,12 @@ def test_change_ci_is_the_paired_t_interval() -> None:
         assert (low <= 0.0 <= high) == (paired_pvalue(treated, base) >= 0.05)
         assert paired_pvalue(treated, base) == pytest.approx(
             scipy_stats.ttest_rel(treated, base).pvalue)
+
+
+def test_change_ci_of_a_rate_stops_at_minus_100_percent() -> None:
+    from analyze.analysis import Settings
+    from analyze.claims import change_ci
+
+    low, high = change_ci(np.array([0.0, 0.0, 3.0, 0.0, 1.0]), np.array([90.0, 100.0, 95.0, 97.0, 99.0]),
+                          Settings())
+    assert low == -100.0 and -100.0 < high < -90.0
