@@ -23,12 +23,11 @@ schema version raise ``LogError`` exactly as ``read_log`` does.
 
 from __future__ import annotations
 
-import os
 import struct
 import threading
 import zlib
 from collections.abc import Collection, Iterable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +37,7 @@ import numpy as np
 from record import schema
 from record.logfile import PARTIAL_SUFFIX, LogError
 from scps.errors import ScpsError
+from scps.pools import thread_pool
 
 MAGIC = b"\x89MCAP0\r\n"
 _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
@@ -351,22 +351,13 @@ class _DataCrc:
     whenever the prediction does not hold (a torn or unusual file).
     """
 
-    _pool: tuple[int, ThreadPoolExecutor] | None = None  # (creating process id, pool)
-
     def __init__(self, buf: bytes) -> None:
         self._buf = buf
         self._end = _predicted_data_end(buf)
         self._future: Future[int] | None = None
         if self._end is not None:
-            self._future = self._executor().submit(zlib.crc32, memoryview(buf)[:self._end])
-
-    @classmethod
-    def _executor(cls) -> ThreadPoolExecutor:
-        """This process's hashing thread (a forked child must not reuse its parent's)."""
-        if cls._pool is None or cls._pool[0] != os.getpid():
-            cls._pool = (os.getpid(), ThreadPoolExecutor(max_workers=1,
-                                                         thread_name_prefix="scps-crc"))
-        return cls._pool[1]
+            self._future = thread_pool("scps-crc", 1).submit(zlib.crc32,
+                                                             memoryview(buf)[:self._end])
 
     def of(self, end: int) -> int:
         """CRC32 of ``buf[:end]``, the data section ending at byte ``end``."""

@@ -48,7 +48,6 @@ import enum
 import numbers
 import os
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Final, TypeAlias
 
@@ -56,6 +55,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from scps.errors import ScpsError
+from scps.pools import thread_pool
 
 FloatArray: TypeAlias = NDArray[np.float64]
 BoolArray: TypeAlias = NDArray[np.bool_]
@@ -349,7 +349,7 @@ def _for_each_block(work: Callable[[int], None], starts: range) -> None:
         for start in starts:
             work(start)
         return
-    for _ in _executor(threads).map(work, starts):
+    for _ in thread_pool("scps-shape", threads).map(work, starts):
         pass
 
 
@@ -362,17 +362,6 @@ def shaping_threads() -> int:
             raise ScpsError(f"SCPS_THREADS must be an integer >= 1, got {setting!r}")
         return int(setting)
     return max(1, min(MAX_THREADS, len(os.sched_getaffinity(0))))
-
-
-_EXECUTOR: dict[tuple[int, int], ThreadPoolExecutor] = {}  # (process id, threads) -> pool
-
-
-def _executor(threads: int) -> ThreadPoolExecutor:
-    """This process's pool of ``threads`` workers (a forked child gets a pool of its own)."""
-    key = (os.getpid(), threads)
-    if key not in _EXECUTOR:
-        _EXECUTOR[key] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="scps-shape")
-    return _EXECUTOR[key]
 
 
 def _reported_kl(method: str, shaped: _Shaped, problem: _Problem) -> FloatArray:
