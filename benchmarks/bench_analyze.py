@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from analyze.synth import random_episode, raw_episodes, run_metadata, write_log, write_raw_log
+from analyze.synth import RawEpisode, random_episode, raw_episodes, run_metadata, write_log, write_raw_log
 from record import schema
 from record.config import RunConfig, task_path
 from record.envs import resolve_env
@@ -82,7 +82,7 @@ def template(path: Path, *, env: str, vehicles: int, episodes: int, seed: int,
 
 def paper_grid_logs(directory: Path, episodes: int, experiments: int) -> tuple[int, int]:
     """Synthesise the paper grid under ``directory`` (kept if already there); (files, steps)."""
-    pools: dict[str, list[tuple[list[bytes], bytes]]] = {}
+    pools: dict[str, list[RawEpisode]] = {}
     for env, vehicles in (("in-distribution", 21), ("zero-shot", 51)):
         pool_log = directory / "_templates" / f"{env}.mcap"
         if not pool_log.exists():

@@ -158,8 +158,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"max |difference| batched vs numpy per state: {deviation:.1e}")
     print("batched throughput per method:")
     for method in METHODS:
-        seconds = best_time_s(functools.partial(run, method), args.repeats)
-        print(f"  {method:<12} {args.n / seconds:12,.0f} states/s")
+        method_seconds = best_time_s(functools.partial(run, method), args.repeats)
+        print(f"  {method:<12} {args.n / method_seconds:12,.0f} states/s")
 
 
 if __name__ == "__main__":

@@ -255,7 +255,7 @@ class SceneBatch:
         """S, the size of the target-speed grid."""
         return int(self.target_speeds_mps.shape[1])
 
-    def __getitem__(self, key: int | slice | Sequence[int] | np.ndarray) -> SceneBatch:
+    def __getitem__(self, key: int | np.integer | slice | Sequence[int] | np.ndarray) -> SceneBatch:
         """Select steps: ``batch[i]`` (a batch of one), ``batch[i:j]``, or like :meth:`take`."""
         if isinstance(key, slice):
             return self._select(key)

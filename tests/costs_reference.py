@@ -205,7 +205,7 @@ def random_scenes(rng: np.random.Generator, n: int, max_vehicles: int = 8,
     length = np.where(rng.random(n) < 0.8, 5.0, 4.5)
     lane = rng.integers(0, 6, (n, v)) % lanes[:, None]
     if coarse:
-        x = rng.integers(-12, 13, (n, v)) * 2.5
+        x = np.asarray(rng.integers(-12, 13, (n, v)) * 2.5, dtype=np.float64)  # int * float: float64
         offset = rng.choice([0.0, 0.0, 0.0, 1.0, -1.0, 2.0, -2.0, 3.0, -3.0, 1.75], (n, v))
         vx = rng.choice([0.0, 15.0, 20.0, 22.5, 25.0, 27.5, 30.0, 35.0], (n, v))
         speed = rng.choice([15.0, 20.0, 22.5, 25.0, 27.5, 30.0, 32.5, 35.0], (n, v))

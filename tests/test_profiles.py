@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import given, settings
@@ -213,6 +214,7 @@ def test_profile_error_is_a_scps_value_error() -> None:
     ({"constraint_weights": {"CollisionConstraint": -2.0}},
      "constraint_weights.CollisionConstraint"),
 ])
-def test_direct_construction_is_validated(changes: dict[str, object], key: str) -> None:
+def test_direct_construction_is_validated(changes: dict[str, Any], key: str) -> None:
+    # Any: the values are deliberately of the wrong type or out of range
     with pytest.raises(ProfileError, match=f"Profile: key '{key}'"):
         dataclasses.replace(load_profile("cautious"), **changes)

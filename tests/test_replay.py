@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 import pytest
@@ -30,6 +30,14 @@ from scps.profiles import load_profile
 from scps.shaping import Branch, shape
 
 SWEEP = (0.01, 0.1, 1.0, 10.0)
+
+
+class NumericOverrides(TypedDict, total=False):
+    """The numeric keyword arguments of :func:`override_settings`."""
+
+    delta: float
+    beta: float
+    temperature: float
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -138,8 +146,8 @@ def test_changed_delta_takes_the_expected_branches(columns: dict[str, np.ndarray
     out = replay(columns, logged, override_settings(logged, delta=delta))
     np.testing.assert_array_equal(out.result.branch, expected_branches(columns, delta))
     solved = out.result.branch == Branch.SOLVED
-    np.testing.assert_allclose(out.result.kl[solved], delta, rtol=1e-9)
-    assert np.isnan(out.result.beta[~solved]).all()
+    np.testing.assert_allclose(np.asarray(out.result.kl)[solved], delta, rtol=1e-9)
+    assert np.isnan(np.asarray(out.result.beta)[~solved]).all()
     assert (out.result.kl <= delta * (1 + 1e-9)).all()
 
 
@@ -177,7 +185,9 @@ def test_other_temperature_uses_q_values(columns: dict[str, np.ndarray],
 
 def test_override_validation(metadata: dict[str, str]) -> None:
     logged = logged_settings(metadata)
-    for kwargs in ({"delta": 0.0}, {"delta": -1.0}, {"beta": math.inf}, {"temperature": math.nan}):
+    invalid: tuple[NumericOverrides, ...] = (
+        {"delta": 0.0}, {"delta": -1.0}, {"beta": math.inf}, {"temperature": math.nan})
+    for kwargs in invalid:
         with pytest.raises(ScpsError, match="finite number > 0"):
             override_settings(logged, **kwargs)
     with pytest.raises(ScpsError, match="unknown method"):
@@ -210,13 +220,14 @@ def test_summary_matches_a_hand_computation(columns: dict[str, np.ndarray],
         assert row.cost_logged == pytest.approx(sum(by_hand) / len(steps), rel=1e-12)
         by_hand = [sum(new[t][a] * cost[t][a] for a in range(5)) for t in steps]
         assert row.cost_replay == pytest.approx(sum(by_hand) / len(steps), rel=1e-12)
-        for name, values in (("kl_logged", columns["kl"]), ("kl_replay", out.result.kl),
-                             ("beta_logged", columns["beta"]), ("beta_replay", out.result.beta)):
+        for name, values in (("kl_logged", columns["kl"]), ("kl_replay", np.asarray(out.result.kl)),
+                             ("beta_logged", columns["beta"]),
+                             ("beta_replay", np.asarray(out.result.beta))):
             assert getattr(row, name) == pytest.approx(nanmean([values[t] for t in steps]),
                                                        rel=1e-12, nan_ok=True), name
         for branch in Branch:
             assert row.branches[branch.name] == sum(
-                int(out.result.branch[t] == branch) for t in steps)
+                int(np.asarray(out.result.branch)[t] == branch) for t in steps)
     assert sum(report.overall.branches.values()) == report.overall.steps
 
 
