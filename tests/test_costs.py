@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
-from typing import Any, TypedDict, Unpack
+from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 import pytest
 from costs_reference import (
     random_scenes,
@@ -50,35 +48,9 @@ EFFICIENT = load_profile("efficient")
 ZERO = [0, 0, 0, 0, 0]
 
 
-class SceneOptions(TypedDict, total=False):
-    """The keyword arguments of :func:`make_scene` that :func:`scene` passes through."""
-
-    present: npt.ArrayLike | None
-    ego: int
-    target_speeds_mps: Sequence[float]
-    lane_width_m: float
-    vehicle_length_m: float
-
-
-class ProfileChanges(TypedDict, total=False):
-    """The :class:`Profile` fields :func:`profile` may replace."""
-
-    name: str
-    description: str
-    speed_limit_mps: float
-    following_distance_m: float
-    min_ttc_s: float
-    lane_preference: str
-    collision_ttc_s: float
-    norm_weights: Mapping[str, float]
-    constraint_weights: Mapping[str, float]
-    authors_rear_gap: bool
-    envelope_constraints: bool
-
-
 def scene(*others: tuple[float, float, float], ego_speed: float = 25.0, ego_y: float = 4.0,
           ego_lane: int | None = None, ego_target: int | None = None, ego_heading: float = 0.0,
-          lanes: int = 4, **kwargs: Unpack[SceneOptions]) -> SceneBatch:
+          lanes: int = 4, **kwargs: Any) -> SceneBatch:
     """The ego (slot 0, x = 0) plus vehicles given as (x_m, y_m, vx_mps)."""
     xs = [0.0] + [o[0] for o in others]
     ys = [ego_y] + [o[1] for o in others]
@@ -101,7 +73,7 @@ def row(values: np.ndarray) -> list[float]:
     return values[0].tolist()
 
 
-def profile(base: Profile = CAUTIOUS, **changes: Unpack[ProfileChanges]) -> Profile:
+def profile(base: Profile = CAUTIOUS, **changes: Any) -> Profile:
     return dataclasses.replace(base, **changes)
 
 

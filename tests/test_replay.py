@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, TypedDict
+from typing import Any
 
 import numpy as np
 import pytest
@@ -30,14 +30,6 @@ from scps.profiles import load_profile
 from scps.shaping import Branch, shape
 
 SWEEP = (0.01, 0.1, 1.0, 10.0)
-
-
-class NumericOverrides(TypedDict, total=False):
-    """The numeric keyword arguments of :func:`override_settings`."""
-
-    delta: float
-    beta: float
-    temperature: float
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -185,7 +177,7 @@ def test_other_temperature_uses_q_values(columns: dict[str, np.ndarray],
 
 def test_override_validation(metadata: dict[str, str]) -> None:
     logged = logged_settings(metadata)
-    invalid: tuple[NumericOverrides, ...] = (
+    invalid: tuple[dict[str, Any], ...] = (
         {"delta": 0.0}, {"delta": -1.0}, {"beta": math.inf}, {"temperature": math.nan})
     for kwargs in invalid:
         with pytest.raises(ScpsError, match="finite number > 0"):
