@@ -671,10 +671,15 @@ def _slopes(level: _Level, excess: FloatArray) -> _Statistics:
     power *= excess
     raw3 = power.sum(axis=0)
     raw3 /= level.partition
-    raw1 = level.mean
+    return _Statistics(level.kl, level.gap, *_central_moments(level.mean, raw2, raw3))
+
+
+def _central_moments(raw1: FloatArray, raw2: FloatArray, raw3: FloatArray
+                     ) -> tuple[FloatArray, FloatArray]:
+    """Variance and third central moment (M,) from the raw moments E[c], E[c^2], E[c^3]."""
     variance = raw2 - raw1 * raw1
     skewness = raw3 - raw1 * (3.0 * raw2 - 2.0 * raw1 * raw1)
-    return _Statistics(level.kl, level.gap, variance, skewness)
+    return variance, skewness
 
 
 def _scaled_weights(
@@ -729,8 +734,7 @@ def _initial_bracket(
     raw2 = power.sum(axis=0)
     power *= excess
     raw3 = power.sum(axis=0)
-    variance = raw2 - raw1 * raw1
-    skewness = raw3 - raw1 * (3.0 * raw2 - 2.0 * raw1 * raw1)
+    variance, skewness = _central_moments(raw1, raw2, raw3)
     saturation = np.maximum(1.0 - delta / sup_kl, GUESS_SATURATION_FLOOR)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         guess = np.sqrt((2.0 * delta) / (variance * saturation))
