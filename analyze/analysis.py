@@ -17,7 +17,7 @@ tables, figures, JSON report and terminal summary print:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +36,9 @@ COST_METRICS = ("cost_rate_per_hour", "violation_rate_any_constraint",
                 *(f"violation_rate_{n}" for n in CONSTRAINT_NAMES + NORM_NAMES),
                 *(f"violations_per_hour_{n}" for n in NORM_NAMES))
 STAT_COLUMNS = ("n", "mean", "sem", "ci_lo", "ci_hi")
+#: A KL budget has converged to the projection when adaptive's mean PROJECTION share is at
+#: least this (Fig. 3's shading and claim 8).
+CONVERGED_SHARE = 0.99
 
 
 @dataclass(frozen=True)
@@ -106,6 +109,24 @@ def find_config(configs: pd.DataFrame, **attributes: object) -> str | None:
             mask &= (column == value).to_numpy()
     matches = configs.index[mask]
     return str(matches[0]) if len(matches) else None
+
+
+def kl_sweep(analysis: Analysis, *, env: str = "in-distribution", profile: str = "cautious"
+             ) -> dict[float, str]:
+    """Fig. 3's budgets: delta -> the filtered, variant-free adaptive configuration of ``env``
+    and ``profile``, in ascending delta."""
+    configs = analysis.configs
+    chosen = configs[(configs["method"] == "adaptive") & (configs["env"] == env)
+                     & (configs["profile"] == profile) & configs["filter"].astype(bool)
+                     & (configs["variant"] == "")]
+    return {float(row["delta"]): str(config) for config, row in sorted(
+        chosen.iterrows(), key=lambda item: float(item[1]["delta"]))}
+
+
+def converged_deltas(shares: Mapping[float, float], threshold: float = CONVERGED_SHARE
+                     ) -> list[float]:
+    """Budgets whose mean PROJECTION share is at least ``threshold``, ascending."""
+    return sorted(d for d, share in shares.items() if not math.isnan(share) and share >= threshold)
 
 
 def _recorded_configs(dataset: Dataset) -> pd.DataFrame:

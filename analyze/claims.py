@@ -47,7 +47,7 @@ Verdict rules (applied mechanically; :data:`RULES` prints them under the table):
 
 Fig. 3 (claims 8a, 8b): the sweep is every filtered, variant-free adaptive configuration of the
 cautious profile in-distribution; a budget has *converged to the projection* when its mean
-``projection_share`` >= 0.99 (the rule of :func:`analyze.figures.converged_deltas`); the first
+``projection_share`` >= 0.99 (the rule of :func:`analyze.analysis.converged_deltas`); the first
 such budget is the convergence point (the largest budget when none converged, said in the
 detail). 8a is an ordering claim between the smallest budget and the convergence point whose
 sign also requires that no step between consecutive budgets up to convergence increases the cost
@@ -70,9 +70,16 @@ import pandas as pd
 from scipy import stats as scipy_stats
 
 from analyze import stats
-from analyze.analysis import Analysis, Settings, find_config
+from analyze.analysis import (
+    CONVERGED_SHARE,
+    Analysis,
+    Settings,
+    converged_deltas,
+    find_config,
+    kl_sweep,
+)
 from analyze.paper import PAPER_BETA, PAPER_DELTA, load_paper, method_label, paper_number
-from analyze.tables import IN_DISTRIBUTION, ZERO_SHOT, mean_sem_text
+from analyze.tables import IN_DISTRIBUTION, MISSING, ZERO_SHOT, mean_sem_text
 
 HOLDS = "holds"
 QUALITATIVE = "holds qualitatively"
@@ -83,7 +90,6 @@ NOT_MEASURED = "not measured"
 STRENGTH: tuple[str, ...] = (HOLDS, QUALITATIVE, SAME_DIRECTION, DOES_NOT_HOLD)
 VERDICTS: tuple[str, ...] = (*STRENGTH, NOT_MEASURED)
 ALPHA = 0.05
-CONVERGED_SHARE = 0.99  # analyze.figures.CONVERGED_SHARE (not imported: no matplotlib here)
 FIG3_DELTAS: tuple[float, ...] = (0.01, 0.0316, 0.1, 0.3162, 1.0, 3.162, 10.0)
 COLUMNS: tuple[str, ...] = ("id", "claim", "paper", "ours", "verdict", "detail")
 RULES: tuple[tuple[str, str], ...] = (
@@ -98,7 +104,6 @@ RULES: tuple[tuple[str, str], ...] = (
     (NOT_MEASURED, "a configuration the claim needs is not in the logs, or fewer than two "
                    "experiments are shared."),
 )
-_MISSING = "—"
 
 
 @dataclass(frozen=True)
@@ -313,7 +318,7 @@ def sign(value: float) -> int:
 def pct(value: float) -> str:
     """A signed percent with one decimal (``-97.1 %``); "—" for NaN."""
     if math.isnan(value):
-        return _MISSING
+        return MISSING
     return "0.0 %" if round(value, 1) == 0 else f"{value:+.1f} %"
 
 
@@ -345,7 +350,7 @@ def _direction_word(direction: int) -> str:
 
 
 def _number(value: float, scale: float = 1.0) -> str:
-    return _MISSING if math.isnan(value) else f"{value * scale:.2f}"
+    return MISSING if math.isnan(value) else f"{value * scale:.2f}"
 
 
 # ----------------------------------------------------------------------------- verdicts
@@ -410,7 +415,7 @@ def change_row(analysis: Analysis, claim_id: str, text: str, evidence: Compariso
                paper_pct: float, paper_text: str, direction: int) -> Claim:
     """A quantitative claim row: our relative change and its CI against the paper's."""
     if isinstance(evidence, str):
-        return Claim(claim_id, text, paper_text, _MISSING, NOT_MEASURED, evidence)
+        return Claim(claim_id, text, paper_text, MISSING, NOT_MEASURED, evidence)
     metric = _metric(evidence.metric)
     confidence = analysis.settings.confidence
     verdict, detail = change_verdict(evidence, paper_pct, direction, confidence)
@@ -427,7 +432,7 @@ def order_part(evidence: Comparison | str, direction: int, name: str = "") -> Pa
     """One ordering test: the sign of treatment - baseline against ``direction``."""
     prefix = f"{name}: " if name else ""
     if isinstance(evidence, str):
-        return Part(NOT_MEASURED, f"{prefix}{_MISSING}", f"{prefix}{evidence}")
+        return Part(NOT_MEASURED, f"{prefix}{MISSING}", f"{prefix}{evidence}")
     metric = _metric(evidence.metric)
     verdict = order_verdict(evidence.mean_diff, evidence.significant, direction)
     relation = "<" if direction < 0 else ">"
@@ -447,7 +452,7 @@ def difference_part(a: Comparison | str, b: Comparison | str, direction: int,
     """Ordering of two relative changes: ``a.change_pct - b.change_pct`` against ``direction``."""
     for evidence in (a, b):
         if isinstance(evidence, str):
-            return Part(NOT_MEASURED, _MISSING, evidence)
+            return Part(NOT_MEASURED, MISSING, evidence)
     assert isinstance(a, Comparison) and isinstance(b, Comparison)
     estimate, low, high = change_difference(a, b, settings)
     significant = (low > 0 or high < 0) if not math.isnan(low) else False
@@ -664,20 +669,10 @@ def claims_7(ctx: Context) -> list[Claim]:
     return rows + _below_rows(ctx, "7", ZERO_SHOT, ("cautious",), "fgh")
 
 
-def _sweep(ctx: Context) -> dict[float, str]:
-    """Fig. 3's budgets: delta -> filtered, variant-free adaptive cautious in-distribution config."""
-    configs = ctx.analysis.configs
-    chosen = configs[(configs["method"] == "adaptive") & (configs["env"] == ctx.env_in)
-                     & (configs["profile"] == "cautious") & configs["filter"].astype(bool)
-                     & (configs["variant"] == "")]
-    return {float(row["delta"]): str(config) for config, row in sorted(
-        chosen.iterrows(), key=lambda item: float(item[1]["delta"]))}
-
-
 def _convergence(ctx: Context, sweep: dict[float, str]) -> tuple[float, str]:
     """The first budget converged to the projection (else the largest) and a sentence."""
-    converged = [d for d, c in sweep.items()
-                 if ctx.analysis.stat(c, "projection_share") >= CONVERGED_SHARE]
+    converged = converged_deltas(
+        {d: ctx.analysis.stat(c, "projection_share") for d, c in sweep.items()})
     if converged:
         return converged[0], f"converged to the projection from δ = {converged[0]:g} " \
                              f"(projection share ≥ {CONVERGED_SHARE:g})"
@@ -688,7 +683,7 @@ def _convergence(ctx: Context, sweep: dict[float, str]) -> tuple[float, str]:
 
 def claims_8(ctx: Context) -> list[Claim]:
     """Fig. 3: the cost rate falls with delta up to convergence; collisions are lowest before."""
-    sweep = _sweep(ctx)
+    sweep = kl_sweep(ctx.analysis, env=ctx.env_in)
     text_a = "Fig. 3 (cautious, in-distribution): the cost rate decreases as δ grows until " \
              "adaptive converges to the projection"
     text_b = "Fig. 3: the collision rate is lowest at a δ before that convergence"
@@ -698,8 +693,8 @@ def claims_8(ctx: Context) -> list[Claim]:
     note = f"; budgets of the paper not in the logs: {', '.join(missing)}" if missing else ""
     if len(sweep) < 2:
         reason = f"{len(sweep)} adaptive budget(s) in the logs; two are needed{note}"
-        return [Claim("8a", text_a, paper, _MISSING, NOT_MEASURED, reason),
-                Claim("8b", text_b, paper, _MISSING, NOT_MEASURED, reason)]
+        return [Claim("8a", text_a, paper, MISSING, NOT_MEASURED, reason),
+                Claim("8b", text_b, paper, MISSING, NOT_MEASURED, reason)]
     end, sentence = _convergence(ctx, sweep)
     return [_sweep_cost_row(ctx, sweep, end, text_a, paper, sentence + note),
             _sweep_collision_row(ctx, sweep, end, text_b, paper, sentence + note)]
@@ -714,7 +709,7 @@ def _sweep_cost_row(ctx: Context, sweep: dict[float, str], end: float, text: str
     metric = "cost_rate_per_hour"
     deltas = [d for d in sweep if d <= end]
     if len(deltas) < 2:
-        return Claim("8a", text, paper, _MISSING, NOT_MEASURED,
+        return Claim("8a", text, paper, MISSING, NOT_MEASURED,
                      f"{sentence}; no smaller budget to compare with")
     means = " → ".join(_number(ctx.analysis.stat(sweep[d], metric), 0.01) for d in deltas)
     rises = []

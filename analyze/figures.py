@@ -4,9 +4,10 @@
   one bar per (series, action) with SEM error bars across experiments;
 * :func:`plot_kl_sweep` (Fig. 3): collision and cost rate against the KL budget (log x axis),
   mean with a ±SEM band, the projection's level for reference, and a shaded region where the
-  adaptive method has *converged to the projection*. Rule (:func:`converged_deltas`): a budget
-  counts as converged when, averaged over experiments, at least 99 % of the steps that reached
-  the KL test ended in the PROJECTION branch (``projection_share`` >= 0.99; steps whose cost was
+  adaptive method has *converged to the projection*. Rule
+  (:func:`analyze.analysis.converged_deltas`): a budget counts as converged when, averaged
+  over experiments, at least 99 % of the steps that reached the KL test ended in the PROJECTION
+  branch (``projection_share`` >= 0.99; steps whose cost was
   uniform, where every method returns the filtered policy, do not count);
 * :func:`plot_cost_breakdown`: the cost rate of each configuration stacked by norm (weight x
   violations per hour, so the stack sums to the cost rate).
@@ -17,7 +18,6 @@ Each ``plot_*`` function returns ``(fig, axes)``; :func:`save` writes PNG and PD
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,12 +28,11 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from analyze.analysis import Analysis
+from analyze.analysis import Analysis, converged_deltas, kl_sweep
 from analyze.paper import METHOD_ORDER, PAPER_DELTA, method_label
 from analyze.stats import sem
 from scps.costs import ACTION_NAMES, NORM_NAMES
 
-CONVERGED_SHARE = 0.99
 _ACTION_LABELS = ("Lane Left", "Idle", "Lane Right", "Faster", "Slower")
 
 
@@ -90,12 +89,6 @@ def action_rate_inputs(analysis: Analysis, *, env: str = "in-distribution",
 
 
 # ----------------------------------------------------------------------------- Fig. 3
-def converged_deltas(shares: Mapping[float, float], threshold: float = CONVERGED_SHARE
-                     ) -> list[float]:
-    """Budgets whose mean PROJECTION share is at least ``threshold`` (module docstring)."""
-    return sorted(d for d, share in shares.items() if not math.isnan(share) and share >= threshold)
-
-
 def plot_kl_sweep(summary: pd.DataFrame, sweep: Mapping[float, str], *,
                   projection: str | None = None, converged: Sequence[float] = ()
                   ) -> tuple[Figure, np.ndarray]:
@@ -157,11 +150,7 @@ def _curve(summary: pd.DataFrame, configs: Sequence[str], metric: str, scale: fl
 def kl_sweep_inputs(analysis: Analysis, *, env: str = "in-distribution",
                     profile: str = "cautious") -> tuple[dict[float, str], str | None, list[float]]:
     """Fig. 3's inputs: (delta -> adaptive config, projection config, converged deltas)."""
-    configs = analysis.configs
-    chosen = configs[(configs["method"] == "adaptive") & (configs["env"] == env)
-                     & (configs["profile"] == profile) & configs["filter"].astype(bool)
-                     & (configs["variant"] == "")]
-    sweep = {float(row["delta"]): str(config) for config, row in chosen.iterrows()}
+    sweep = kl_sweep(analysis, env=env, profile=profile)
     shares = {d: analysis.stat(c, "projection_share") for d, c in sweep.items()}
     projection = analysis.find(method="projection", env=env, profile=profile, filter=True,
                                variant="")

@@ -187,12 +187,6 @@ def test_paired_pvalue_of_constant_differences() -> None:
     assert claims.paired_pvalue(t, b) == pytest.approx(float(ttest_rel(t, b).pvalue))
 
 
-def test_convergence_rule_matches_the_figure() -> None:
-    from analyze import figures
-
-    assert claims.CONVERGED_SHARE == figures.CONVERGED_SHARE
-
-
 # ----------------------------------------------------------------------------- the paper's data
 def test_the_papers_numbers_support_its_claims(paper_analysis: Analysis) -> None:
     rows = check_claims(paper_analysis)
