@@ -264,14 +264,14 @@ def write_dataset(directory: Path, runs: Sequence[LoadedRun], notes: Sequence[st
 
 
 # ----------------------------------------------------------------------------- reading
-def read_manifest(directory: Path) -> dict[str, Any]:
+def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
     """The manifest of a dataset directory, checked.
 
     Raises:
         ScpsError: missing, unreadable or not JSON; not a dataset manifest; another schema
             version; a key missing or of the wrong type.
     """
-    path = directory / MANIFEST
+    path = Path(directory) / MANIFEST
     manifest = read_user_file(path, "results dataset manifest", json.loads, "JSON")
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise ScpsError(f"{path}: not a results dataset manifest (no \"format\": \"{FORMAT}\")")
@@ -416,7 +416,8 @@ def _check_profile(profile: Profile, stored: Mapping[str, Profile]) -> None:
                     f"{', '.join(stored) or 'no profile'} only; re-cost from the logs")
 
 
-def load_dataset(directory: Path, *, profile: Profile | None = None) -> Dataset:
+def load_dataset(directory: str | os.PathLike[str], *, profile: Profile | None = None
+                 ) -> Dataset:
     """Load a results dataset into the :class:`analyze.load.Dataset` its logs would give.
 
     The runs of profile-independent methods stand in for other profiles as with
@@ -435,6 +436,7 @@ def load_dataset(directory: Path, *, profile: Profile | None = None) -> Dataset:
         ScpsError: a missing, changed or unreadable file, another schema version, columns that
             do not match, inconsistent files, or a profile the dataset has no costs under.
     """
+    directory = Path(directory)
     manifest = read_manifest(directory)
     stored = _parse_profiles(directory, manifest["recost_profiles"], "recost_profiles")
     if profile is not None:

@@ -29,7 +29,14 @@ import pytest
 
 from analyze import tables
 from analyze.analysis import Analysis, analyse
-from analyze.dataset import SCHEMA_VERSION, STEP_COLUMNS, file_sha256, load_dataset, write_dataset
+from analyze.dataset import (
+    SCHEMA_VERSION,
+    STEP_COLUMNS,
+    file_sha256,
+    load_dataset,
+    read_manifest,
+    write_dataset,
+)
 from analyze.dataset_layout import EPISODES_FILE, MANIFEST, RUNS_FILE, STEPS_FILE, find_dataset
 from analyze.load import Dataset, RecostPlan, load, read_runs
 from analyze.paper import load_paper
@@ -105,6 +112,12 @@ def _same_analysis(a: Analysis, b: Analysis) -> None:
 
 
 # ----------------------------------------------------------------------------- equality
+def test_a_string_path_loads_like_a_path(exported: Path) -> None:
+    a, b = load_dataset(str(exported)), load_dataset(exported)
+    pd.testing.assert_frame_equal(a.steps, b.steps, check_exact=True)
+    assert read_manifest(str(exported)) == read_manifest(exported)
+
+
 def test_dataset_holds_the_logs_frames(exported: Path, from_logs: Dataset) -> None:
     dataset = load_dataset(exported)
     assert list(dataset.steps.columns) == [c for c in from_logs.steps.columns
