@@ -91,10 +91,10 @@ def numpy_per_state_adaptive(probs: FloatArray, cost: FloatArray, violation: Flo
 
 
 @contextlib.contextmanager
-def single_thread() -> Iterator[None]:
-    """Run :func:`scps.shape` on one thread inside the block (SCPS_THREADS=1)."""
+def shaping_on(threads: int) -> Iterator[None]:
+    """Run :func:`scps.shape` on ``threads`` threads inside the block (SCPS_THREADS)."""
     previous = os.environ.get("SCPS_THREADS")
-    os.environ["SCPS_THREADS"] = "1"
+    os.environ["SCPS_THREADS"] = str(threads)
     try:
         yield
     finally:
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> None:
     m = args.reference_n
 
     def one_thread() -> None:
-        with single_thread():
+        with shaping_on(1):
             run("adaptive")
 
     seconds = best_times_interleaved({

@@ -19,7 +19,6 @@ No assertions.
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 import threading
@@ -27,7 +26,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from bench_shape import realistic_inputs  # noqa: E402  (benchmarks/bench_shape.py)
+from bench_shape import realistic_inputs, shaping_on  # noqa: E402  (benchmarks/bench_shape.py)
 from timing import best_time_s  # noqa: E402  (benchmarks/timing.py)
 
 from scps.shaping import BLOCK_STATES, shape
@@ -68,9 +67,9 @@ def thread_scaling(work: Callable[[], object], calls: int, repeats: int) -> floa
 def shape_rate(n_states: int, threads: int, repeats: int) -> float:
     """States/s of adaptive :func:`scps.shape` on ``n_states`` benchmark states."""
     probs, cost, violation = realistic_inputs(n_states, seed=0)
-    os.environ["SCPS_THREADS"] = str(threads)
-    seconds = best_time_s(
-        lambda: shape(probs, cost=cost, violation=violation, method="adaptive"), repeats)
+    with shaping_on(threads):
+        seconds = best_time_s(
+            lambda: shape(probs, cost=cost, violation=violation, method="adaptive"), repeats)
     return n_states / seconds
 
 
