@@ -2,7 +2,7 @@
 
 Small modules, each over plain arrays / DataFrames (see ``analyze/README.md``):
 
-* :mod:`record.logread` — find logs, read them fast and strictly (torn tails vs corruption);
+* :mod:`record.logs.logread` — find logs, read them fast and strictly (torn tails vs corruption);
 * :mod:`analyze.load` — logs -> step / episode / run DataFrames, re-costing under other profiles;
 * :mod:`analyze.dataset` — the compact Parquet results dataset that stands in for the logs
   (:mod:`analyze.dataset_layout`: its file names, no heavy imports);

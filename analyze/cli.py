@@ -183,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from analyze.dataset_layout import find_dataset
-    from record.logread import find_logs
+    from record.logs.logread import find_logs
     from scps.errors import ScpsError
     from scps.outputs import write_text
     from scps.profiles import load_profile, shipped_profiles

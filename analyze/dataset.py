@@ -57,9 +57,9 @@ from analyze.load import (
     RunInfo,
     assemble,
 )
-from record.config import ConfigKey
-from record.hashing import sha256_file as file_sha256
-from record.schema import SUMMARY_FIELDS
+from record.logs.hashing import sha256_file as file_sha256
+from record.logs.schema import SUMMARY_FIELDS
+from record.runner.config import ConfigKey
 from scps.costs import NORM_NAMES
 from scps.errors import ScpsError, read_user_file
 from scps.outputs import write_bytes
@@ -110,7 +110,7 @@ def steps_schema(recost_profiles: Sequence[str]) -> pa.Schema:
 EPISODES_SCHEMA = pa.schema([*_config_fields(), *(pa.field(n, _arrow(np.dtype(dtype)))
                                                   for n, dtype in SUMMARY_FIELDS.items())])
 #: runs.parquet: the recorded rows of the loader's runs table, plus the recorder's ``slug`` and
-#: the configuration's typed ``temperature`` and ``sample`` (``record.config.ConfigKey``)
+#: the configuration's typed ``temperature`` and ``sample`` (``record.runner.config.ConfigKey``)
 RUNS_SCHEMA = pa.schema([
     pa.field("run", _arrow(RUN_DTYPE)),
     *(pa.field(n, pa.string()) for n in ("config", "slug", *STRING_CONFIG[1:], "variant",

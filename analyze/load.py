@@ -2,10 +2,10 @@
 
 A *run* is one log file: one (configuration, experiment). :func:`load` reads any mix of files
 and directories (searched recursively for ``*.mcap`` and ``*.mcap.partial``) with the fast
-reader of :mod:`record.logread` and builds every column from numpy arrays directly.
+reader of :mod:`record.logs.logread` and builds every column from numpy arrays directly.
 
 Configuration columns (steps, episodes, runs): ``config`` (the label of the run's typed
-:class:`ConfigId`, :attr:`Dataset.configs`: the slug of its :class:`record.config.ConfigKey`,
+:class:`ConfigId`, :attr:`Dataset.configs`: the slug of its :class:`record.runner.config.ConfigKey`,
 e.g. ``in-distribution__adaptive__cautious__delta0.1``, with ``__model<sha8>`` /
 ``__seed<base>`` appended when runs of one key differ in model or base seed), ``method``,
 ``profile``, ``delta`` (KL budget; NaN unless adaptive), ``beta`` (fixed temperature; NaN unless
@@ -27,7 +27,7 @@ Episode columns: the ``Episode`` summary (``episode``, ``seed``, ``length``, ``c
 ``truncated``, ``return``, ``cost``, ``violations``, ``mean_speed``) plus the configuration.
 
 Re-costing (:class:`RecostPlan`): while a run's scenes are in memory, its executed actions can be
-re-costed under other profiles (:func:`record.scenes.recost`). The result,
+re-costed under other profiles (:func:`record.sim.scenes.recost`). The result,
 :attr:`Dataset.recosted`, is a steps-like frame of *virtual runs*: the recorded run's rows (same
 ``config``) with the cost columns and ``profile`` of the other profile; each virtual run is a
 row of the runs table with ``recosted_from`` (the recorded profile) and ``source_run``.
@@ -50,11 +50,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from record.config import ConfigKey
-from record.logfile import LogError
-from record.logread import RawLog, completeness_note, find_logs, read_log
-from record.scenes import ego_lanes
-from record.schema import ACTION_FIELDS, SCALAR_FIELDS, SCENE_COLUMNS, Kind, fields_of
+from record.logs.logfile import LogError
+from record.logs.logread import RawLog, completeness_note, find_logs, read_log
+from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS, SCENE_COLUMNS, Kind, fields_of
+from record.runner.config import ConfigKey
+from record.sim.scenes import ego_lanes
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, NORM_NAMES, custom_term_names
 from scps.errors import ScpsError
 from scps.profiles import Profile, parse_profile
@@ -116,7 +116,7 @@ class RunInfo:
 
     Attributes:
         path: the log file.
-        key: its configuration, typed (:class:`record.config.ConfigKey`).
+        key: its configuration, typed (:class:`record.runner.config.ConfigKey`).
         profile: the recorded profile (``key.profile`` is its name).
         experiment, base_seed, model_sha256, dt_s, planned_episodes: as recorded.
     """
@@ -277,7 +277,7 @@ def step_arrays(columns: dict[str, np.ndarray], *, per_action: bool = False,
     """The per-step columns of one run (module docstring) from its log columns.
 
     Args:
-        columns: log columns of N steps (``record.logread.read_columns`` layout); the ego lane
+        columns: log columns of N steps (``record.logs.logread.read_columns`` layout); the ego lane
             is ``ego_lane`` (or, in older logs, derived from the scene columns) and
             ``scene_lanes_count`` gives the lane count.
         per_action: also spread every (N, 5) per-action field into ``<field>_<ACTION>``.
@@ -323,7 +323,7 @@ def recost_arrays(columns: dict[str, np.ndarray], profile: Profile) -> dict[str,
     Returns:
         name -> (N,) array; a constraint the profile does not enable is NaN.
     """
-    from record.scenes import recost
+    from record.sim.scenes import recost
 
     breakdown = recost(columns, profile)
     as_columns = {"cost": breakdown.cost, "violation": breakdown.violation,
@@ -485,7 +485,7 @@ def _note_incomplete(item: LoadedRun, note: Callable[[str], None]) -> None:
 
 @dataclass(frozen=True)
 class ConfigId:
-    """One configuration of the analysis: a recorded :class:`record.config.ConfigKey`, plus the
+    """One configuration of the analysis: a recorded :class:`record.runner.config.ConfigKey`, plus the
     model and base seed where runs of that key differ in them.
 
     Attributes:

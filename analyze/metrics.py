@@ -38,7 +38,7 @@ import numpy as np
 import pandas as pd
 
 from analyze.load import RULE_NAMES, custom_terms_in
-from record.schema import BRANCH_NAMES
+from record.logs.schema import BRANCH_NAMES
 from scps.costs import ACTION_NAMES, NORM_NAMES
 
 GROUP: tuple[str, ...] = ("config", "experiment")

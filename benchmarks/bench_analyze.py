@@ -3,10 +3,10 @@
 1. Loading: one log of 100 episodes (random traffic, 21 vehicles, ~20 steps per episode) loaded
    by ``analyze.load.load`` (step DataFrame, episodes, runs) against decoding the same file
    message by message with the plain mcap library plus ``Step.FromString`` (which builds no
-   arrays at all), and against ``record.logread.read_columns``. Also with 51 vehicles
+   arrays at all), and against ``record.logs.logread.read_columns``. Also with 51 vehicles
    (zero-shot-sized scenes), and on any recorded log given with ``--log``. Best of several
    repeats.
-2. Grid: the paper's grid (``record.grid.paper_grid``: 30 configurations x 5 experiments x 100
+2. Grid: the paper's grid (``record.runner.grid.paper_grid``: 30 configurations x 5 experiments x 100
    episodes, ~300k steps, 150 files) synthesised by copying random template episodes under new
    metadata (``tests/synthetic_logs.write_raw_log``: LogWriter's record layout, nothing re-encoded),
    loaded as one directory by ``analyze.load`` (steps/s, against the plain mcap decoding), then
@@ -44,10 +44,10 @@ from synthetic_logs import (  # noqa: E402  (tests/synthetic_logs.py)
     write_raw_log,
 )
 
-from record import schema  # noqa: E402
-from record.config import RunConfig, task_path  # noqa: E402
-from record.envs import resolve_env  # noqa: E402
-from record.grid import paper_grid  # noqa: E402
+from record.logs import schema  # noqa: E402
+from record.runner.config import RunConfig, task_path  # noqa: E402
+from record.runner.grid import paper_grid  # noqa: E402
+from record.sim.envs import resolve_env  # noqa: E402
 
 REPEATS = 5
 
@@ -120,7 +120,7 @@ def paper_grid_logs(directory: Path, episodes: int, experiments: int) -> tuple[i
 def load_speed(path: Path, label: str) -> None:
     """Steps/s of analyze.load, read_columns and the plain mcap decoding on one log."""
     from analyze.load import load
-    from record.logread import read_columns
+    from record.logs.logread import read_columns
 
     steps = len(load([path]).steps)
     ours = best_of(lambda: load([path]))
@@ -128,7 +128,7 @@ def load_speed(path: Path, label: str) -> None:
     columns = best_of(lambda: read_columns(path))
     print(f"load, {label}, {steps} steps: analyze.load {steps / ours:,.0f} steps/s; plain mcap "
           f"+ FromString {steps / plain:,.0f} steps/s (ratio {plain / ours:.2f}x); "
-          f"record.logread.read_columns {steps / columns:,.0f} steps/s")
+          f"record.logs.logread.read_columns {steps / columns:,.0f} steps/s")
 
 
 def loading(directory: Path, logs: list[Path]) -> None:

@@ -1,4 +1,4 @@
-"""Policy steps/s per core of record.batchsim at B = 1, 16, 64, 256 against highway-env.
+"""Policy steps/s per core of record.sim.batchsim at B = 1, 16, 64, 256 against highway-env.
 
 Usage::
 
@@ -6,7 +6,7 @@ Usage::
                                         [--repeats 2] [--batches 1,16,64,256]
 
 Arms, interleaved in each repeat so that all see the same machine load (one process, one core):
-highway-env unpatched, highway-env with record.fastsim, and BatchHighway at each B. Every arm
+highway-env unpatched, highway-env with record.sim.fastsim, and BatchHighway at each B. Every arm
 runs ``--steps`` policy steps per environment row of random actions (a fixed generator) on
 episodes seeded from 0 on; a finished episode is reset with the next seed, and resets are timed
 (they are part of recording). Reported: the best rate of each arm and its ratio to both
@@ -26,16 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
-from record import fastsim
-from record.batchsim import BatchHighway
-from record.envs import ENV_ID, NAMED_ENVS, make_env
+from record.sim import fastsim
+from record.sim.batchsim import BatchHighway
+from record.sim.envs import ENV_ID, NAMED_ENVS, make_env
 
 METRICS = Path(__file__).resolve().parents[1] / "results" / "metrics.csv"
 
 
 def time_highway_env(config: dict, steps: int, patched: bool) -> float:
     """Wall-clock time [s] of ``steps`` policy steps of one highway-env environment, with
-    record.fastsim installed (``patched``) or highway-env's own methods in place."""
+    record.sim.fastsim installed (``patched``) or highway-env's own methods in place."""
     with fastsim.patched(patched):
         assert fastsim.installed() == patched and fastsim.highway_env_own() != patched, \
             "the arm does not run what it claims"

@@ -28,9 +28,9 @@ from unittest import mock
 
 from mcap.reader import NonSeekingReader
 
-from record import ray_backend, run
-from record.config import RunConfig, Task, task_path
-from record.logfile import EpisodeRecord, LogWriter
+from record.logs.logfile import EpisodeRecord, LogWriter
+from record.runner import ray_backend, run
+from record.runner.config import RunConfig, Task, task_path
 
 
 def payloads(path: Path) -> list[bytes]:

@@ -7,7 +7,7 @@
    adaptive method's cost per step is printed too (its trajectories differ, so per step).
 2. Scaling: episodes/s of ``run_tasks`` with 1 and 2 workers on the same episodes.
 
-Both run highway-env as ``scps record`` does: with ``record.fastsim`` unless ``SCPS_FASTSIM=0``.
+Both run highway-env as ``scps record`` does: with ``record.sim.fastsim`` unless ``SCPS_FASTSIM=0``.
 
 Usage: python benchmarks/bench_record.py [--model PATH] [--episodes N]
 """
@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from record.config import DEFAULT_MODEL, RunConfig, Task, episode_seed
-from record.envs import IN_DISTRIBUTION, fast_sim_enabled, make_env
-from record.logfile import LogWriter
-from record.policy import load_policy
-from record.rollout import simulate_episode, supervisor_for
-from record.run import run_metadata, run_tasks
+from record.agents.policy import load_policy
+from record.logs.logfile import LogWriter
+from record.runner.config import DEFAULT_MODEL, RunConfig, Task, episode_seed
+from record.runner.rollout import simulate_episode, supervisor_for
+from record.runner.run import run_metadata, run_tasks
+from record.sim.envs import IN_DISTRIBUTION, fast_sim_enabled, make_env
 
 
 def bare_greedy(env: object, policy: object, seeds: list[int]) -> tuple[float, int]:
@@ -59,11 +59,11 @@ def recorded(env: object, policy: object, config: RunConfig, episodes: int,
 
 def main() -> None:
     """Run both benchmarks (highway-env patched as ``scps record`` has it) and print the ratios."""
-    from record import fastsim
+    from record.sim import fastsim
 
     with fastsim.patched(fast_sim_enabled()):
         assert fastsim.installed() == fast_sim_enabled()
-        print(f"record.fastsim installed: {fastsim.installed()}")
+        print(f"record.sim.fastsim installed: {fastsim.installed()}")
         _measure()
 
 

@@ -8,7 +8,7 @@ Without LOG it records a small log first (5 episodes of 15 s on the in-distribut
 an untrained DQN: near-uniform distributions, so almost every state needs the adaptive solver,
 the slowest branch). The log's steps are tiled to the requested sizes. Goals: re-shaping at least
 1M states/s and re-costing at least 100k steps/s; the ratios compare with calling
-``scps.shaping.shape`` / ``record.scenes.recost`` step by step.
+``scps.shaping.shape`` / ``record.sim.scenes.recost`` step by step.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from record.logread import read_columns
-from record.scenes import recost
+from record.logs.logread import read_columns
+from record.sim.scenes import recost
 from replay.reshape import ReplaySettings, logged_costs, logged_settings, reshape
 from replay.selection import Columns, take_steps
 from scps.profiles import load_profile
@@ -38,9 +38,9 @@ def record_small_log(directory: Path) -> Path:
     import torch
     from stable_baselines3 import DQN
 
-    from record.config import RunConfig, Task
-    from record.envs import make_env, resolve_env
-    from record.run import run_tasks
+    from record.runner.config import RunConfig, Task
+    from record.runner.run import run_tasks
+    from record.sim.envs import make_env, resolve_env
 
     env_file = directory / "env.json"
     env_file.write_text(json.dumps({"duration": 15}))

@@ -1,4 +1,4 @@
-"""Throughput of highway-env policy steps with and without ``record.fastsim``'s patches.
+"""Throughput of highway-env policy steps with and without ``record.sim.fastsim``'s patches.
 
 Usage::
 
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from record.envs import NAMED_ENVS, fast_sim_enabled, make_env
+from record.sim.envs import NAMED_ENVS, fast_sim_enabled, make_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,7 +58,7 @@ def child(env_name: str, steps: int) -> None:
     """One arm: set highway-env up as ``scps record`` does (``SCPS_FASTSIM``), time, report."""
     from highway_env.road.road import Road
 
-    from record import fastsim
+    from record.sim import fastsim
 
     with fastsim.patched(fast_sim_enabled()):
         own = Road.__dict__["act"].__module__.startswith("highway_env.")
@@ -102,7 +102,7 @@ def main() -> None:
     plain, fast = args.steps / best[False], args.steps / best[True]
     print(f"{args.env}: {args.steps} policy steps, best of {args.repeats}, one process per run")
     print(f"  plain highway-env (SCPS_FASTSIM=0) {plain:8.2f} steps/s")
-    print(f"  record.fastsim    (SCPS_FASTSIM=1) {fast:8.2f} steps/s")
+    print(f"  record.sim.fastsim    (SCPS_FASTSIM=1) {fast:8.2f} steps/s")
     print(f"  ratio                              {fast / plain:8.2f}x  (identical trajectories)")
 
 

@@ -6,7 +6,7 @@ Run from the repository root: ``python benchmarks/bench_supervisor.py``. Prints
 * ``decide_batch`` throughput at B = 64 and B = 1024, as a ratio against the per-state rate;
 * the supervision overhead in a user loop (``scene_from_env`` + the agent + ``decide``) as a share
   of one highway-fast-v0 step (in-distribution config, the shipped DQN), both measured in the same
-  loop, interleaved, with highway-env as it comes (``--fastsim``: with ``record.fastsim``
+  loop, interleaved, with highway-env as it comes (``--fastsim``: with ``record.sim.fastsim``
   installed, which makes env.step about 1.8x faster and so the share larger). Goal: at most 5 %.
 
 Each arm checks that it computes what it claims (batched rows equal per-state decisions in every
@@ -26,13 +26,13 @@ from pathlib import Path
 import numpy as np
 from timing import best_times_interleaved  # benchmarks/timing.py (the script's directory)
 
-from record import fastsim
-from record.config import DEFAULT_MODEL
-from record.envs import IN_DISTRIBUTION, make_env
-from record.logread import read_columns
-from record.policy import load_agent
-from record.scenes import scene_from_env, scenes_from_columns
-from record.supervised import SupervisedPolicy
+from record.agents.policy import load_agent
+from record.logs.logread import read_columns
+from record.runner.config import DEFAULT_MODEL
+from record.runner.supervised import SupervisedPolicy
+from record.sim import fastsim
+from record.sim.envs import IN_DISTRIBUTION, make_env
+from record.sim.scenes import scene_from_env, scenes_from_columns
 from scps.scene import SceneBatch
 from scps.supervisor import Decision, Supervisor
 
@@ -143,7 +143,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--fastsim", action="store_true",
-                        help="time the loop with record.fastsim installed (a faster env.step, so "
+                        help="time the loop with record.sim.fastsim installed (a faster env.step, so "
                              "a larger share for supervision); default: highway-env as it comes")
     args = parser.parse_args()
     supervisor = Supervisor("cautious", method="adaptive", delta=0.1)
@@ -151,7 +151,7 @@ def main() -> None:
     with fastsim.patched(args.fastsim):
         assert fastsim.installed() == args.fastsim
         assert fastsim.highway_env_own() != args.fastsim
-        print(f"highway-env {'with' if args.fastsim else 'without'} record.fastsim")
+        print(f"highway-env {'with' if args.fastsim else 'without'} record.sim.fastsim")
         bench_loop(supervisor, args.steps, args.rounds)
 
 

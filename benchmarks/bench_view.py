@@ -1,4 +1,4 @@
-"""Cost of the road view topics (record.view) in a log: file size and time, against the same log
+"""Cost of the road view topics (record.logs.view) in a log: file size and time, against the same log
 without them, measured in the same run.
 
 1. Writer: the shipped fixture log's episodes written again with and without the view
@@ -23,14 +23,14 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from record import view
-from record.config import DEFAULT_MODEL, RunConfig, Task
-from record.envs import IN_DISTRIBUTION, make_env
-from record.logfile import EpisodeRecord, LogWriter
-from record.logread import episode_records, read_columns, read_log
-from record.policy import load_policy
-from record.rollout import simulate_episode, supervisor_for
-from record.run import run_metadata
+from record.agents.policy import load_policy
+from record.logs import view
+from record.logs.logfile import EpisodeRecord, LogWriter
+from record.logs.logread import episode_records, read_columns, read_log
+from record.runner.config import DEFAULT_MODEL, RunConfig, Task
+from record.runner.rollout import simulate_episode, supervisor_for
+from record.runner.run import run_metadata
+from record.sim.envs import IN_DISTRIBUTION, make_env
 
 FIXTURE = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / \
     "in-distribution_adaptive_cautious_3ep.mcap"

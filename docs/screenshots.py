@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from record.logread import read_columns
+from record.logs.logread import read_columns
 from replay import headless
 from replay.reshape import logged_settings, override_settings, replay
 from scps.cli import main as scps

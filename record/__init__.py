@@ -1,6 +1,6 @@
 """Recording: highway-env + Stable-Baselines3 rollouts under the SCPS supervisor, logged to MCAP.
 
-The Python API for your own loop (imported lazily, so ``import record.config`` stays light):
+The Python API for your own loop (imported lazily, so ``import record.runner.config`` stays light):
 
 * :func:`scene_from_env` — the live environment's state as a one-state ``scps.SceneBatch``.
 * :func:`load_agent` — any SB3 DQN / QR-DQN / PPO / A2C / MaskablePPO MLP zip, without unpickling.
@@ -16,13 +16,13 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "scene_from_env": "record.scenes",
-    "load_agent": "record.policy",
-    "FunctionAgent": "record.policy",
-    "ModelError": "record.policy",
-    "SupervisedPolicy": "record.supervised",
-    "SupervisedEnv": "record.wrappers",
-    "LogRecorder": "record.wrappers",
+    "scene_from_env": "record.sim.scenes",
+    "load_agent": "record.agents.policy",
+    "FunctionAgent": "record.agents.policy",
+    "ModelError": "record.agents.policy",
+    "SupervisedPolicy": "record.runner.supervised",
+    "SupervisedEnv": "record.runner.wrappers",
+    "LogRecorder": "record.runner.wrappers",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -163,7 +163,7 @@ class _Inputs:
 
 def _load(args: argparse.Namespace) -> _Inputs:
     """Read the log, resolve the settings and select the episodes."""
-    from record.logread import read_columns
+    from record.logs.logread import read_columns
     from replay import reshape, selection
 
     episodes = selection.parse_episodes(args.episodes)
@@ -244,7 +244,7 @@ def one_log(path: Path) -> Path:
     Raises:
         ScpsError: a folder with no log, or with more than one (they are listed).
     """
-    from record.logread import find_logs
+    from record.logs.logread import find_logs
 
     if not path.is_dir():
         return path

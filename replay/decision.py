@@ -33,7 +33,7 @@ import numpy as np
 import rerun as rr
 from numpy.typing import NDArray
 
-from record import palette
+from record.logs import palette
 from replay.reshape import Replay
 from scps.costs import ACTION_NAMES, NUM_ACTIONS
 from scps.shaping import Branch

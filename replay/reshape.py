@@ -4,7 +4,7 @@ The inputs are a log's own columns: the base distribution ``probs_base`` (or, at
 temperature, the logged ``q_values``), and the constraint and norm costs. With the log's profile
 the logged costs are used as they are (``scps verify`` checks they recompute identically); with
 another profile every constraint and norm is recomputed from the logged scenes
-(:func:`record.scenes.recost`). All selected steps are then shaped in one batched
+(:func:`record.sim.scenes.recost`). All selected steps are then shaped in one batched
 :func:`scps.shaping.shape` call.
 """
 
@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from record.logread import run_config
-from record.scenes import recost
+from record.logs.logread import run_config
+from record.sim.scenes import recost
 from scps.costs import CONSTRAINT_NAMES, NORM_NAMES
 from scps.errors import FieldError, ScpsError
 from scps.profiles import Profile, load_profile, parse_profile

@@ -2,7 +2,7 @@
 
 x is metres ahead of the ego, y the world lateral coordinate (lane ``i`` centred at
 ``y = i * lane_width``, lane 0 on top as in highway-env). The road is drawn on the view's own
-background, with mid-grey lane lines and colours from :mod:`record.palette`, so that the marks
+background, with mid-grey lane lines and colours from :mod:`record.logs.palette`, so that the marks
 and the labels (which the viewer puts on a box of the theme's background) read the same in the
 viewer's light and dark themes.
 
@@ -32,8 +32,8 @@ import numpy as np
 import rerun as rr
 from numpy.typing import NDArray
 
-from record import palette
-from record.scenes import scenes_from_columns
+from record.logs import palette
+from record.sim.scenes import scenes_from_columns
 from scps.costs import lane_neighbours
 from scps.shaping import ShapeResult
 

@@ -15,7 +15,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from record.schema import RAGGED_COLUMNS
+from record.logs.schema import RAGGED_COLUMNS
 from scps.errors import FieldError, ScpsError
 
 Columns = dict[str, np.ndarray]
@@ -71,7 +71,7 @@ def take_steps(columns: Mapping[str, np.ndarray], rows: Sequence[int] | IndexArr
     """Take the given step rows of log columns, ragged scene columns included.
 
     Args:
-        columns: log step columns (layout of ``record.logread.read_columns``): per-step arrays
+        columns: log step columns (layout of ``record.logs.logread.read_columns``): per-step arrays
             (T, ...) and the ragged ``scene_*`` vehicle arrays (sum(scene_count),).
         rows: (M,) step indices into the T steps, in any order, repeats allowed.
 

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from record.schema import BRANCH_NAMES
+from record.logs.schema import BRANCH_NAMES
 from scps.shaping import ShapeResult
 
 FloatArray = NDArray[np.float64]

@@ -62,7 +62,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
-from record import palette
+from record.logs import palette
 from replay import decision, road
 from replay.reshape import Replay
 from replay.selection import format_episodes

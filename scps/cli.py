@@ -24,9 +24,9 @@ from scps.errors import FieldError
 #: subcommand name -> module implementing it
 SUBCOMMANDS: dict[str, str] = {
     "profiles": "scps.cli_profiles",
-    "train": "record.cli_train",
-    "record": "record.cli_record",
-    "verify": "record.cli_verify",
+    "train": "record.cli.train",
+    "record": "record.cli.record",
+    "verify": "record.cli.verify",
     "replay": "replay.cli",
     "analyze": "analyze.cli",
 }

@@ -472,9 +472,11 @@ def lane_change_collision_constraint(scene: SceneBatch, ctx: ActionContext, /, *
 
 @register_builtin("SafetyEnvelopeConstraint", "constraint", option="envelope_constraints")
 def safety_envelope_constraint(scene: SceneBatch, ctx: ActionContext, /) -> FloatArray:
-    """Authors' extra constraint (option ``envelope_constraints``). Lane kept: gap to the
-    current lane's front neighbour below one vehicle length L."""
-    return _neighbour_rule(ctx, lambda side: side.gap_m < ctx.vehicle_length_m, False)
+    """Authors' extra constraint (option ``envelope_constraints``). Lane kept, except SLOWER (it
+    mitigates, as in the authors' code): gap to the current lane's front neighbour below one
+    vehicle length L."""
+    return _neighbour_rule(ctx, lambda side: side.gap_m < ctx.vehicle_length_m, False,
+                           exempt_actions=(SLOWER,))
 
 
 @register_builtin("LaneChangeSafetyEnvelopeConstraint", "constraint",

@@ -3,7 +3,7 @@
 The ``scps`` command turns SIGTERM into :class:`Terminated` (a ``KeyboardInterrupt``) so every
 output is cleaned up as on Ctrl-C. Python runs a signal handler between any two bytecodes, so an
 exception raised there can land inside a writer's bookkeeping (an MCAP chunk written but its
-index not yet): code that must not be cut (:class:`record.logfile.LogWriter`) runs inside
+index not yet): code that must not be cut (:class:`record.logs.logfile.LogWriter`) runs inside
 :func:`deferred`, and a signal arriving there is raised when the block ends.
 """
 

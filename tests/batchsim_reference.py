@@ -1,7 +1,7 @@
-"""highway-env itself as the reference of :mod:`record.batchsim`: frame-by-frame comparisons.
+"""highway-env itself as the reference of :mod:`record.sim.batchsim`: frame-by-frame comparisons.
 
 :func:`compare_episodes` runs highway-env (one environment object per batch row) and a
-:class:`record.batchsim.BatchHighway` side by side, one simulation frame at a time, and reports the
+:class:`record.sim.batchsim.BatchHighway` side by side, one simulation frame at a time, and reports the
 first difference of any vehicle's position, heading, speed, lane, target lane, crashed flag, or of
 the observation, reward, terminated or truncated (compared with ``==``, NaN-free).
 """
@@ -13,12 +13,12 @@ from typing import Any
 
 import numpy as np
 
-from record.batchsim import BatchHighway
+from record.sim.batchsim import BatchHighway
 
 
 def make_reference(env_id: str, overrides: dict[str, Any]) -> Any:
     """A highway-env environment, unwrapped (highway-env as the caller has it: it is stepped
-    with record.fastsim only inside :func:`compare_episodes`)."""
+    with record.sim.fastsim only inside :func:`compare_episodes`)."""
     import gymnasium as gym
     import highway_env  # noqa: F401
 
@@ -115,7 +115,7 @@ def compare_episodes(env_id: str, overrides: dict[str, Any], seeds: list[int],
                      max_steps: int | None = None) -> dict[str, int]:
     """Run ``len(seeds)`` episodes in highway-env and in one batch; raise on the first difference.
 
-    highway-env runs with record.fastsim installed for the call (it is bit-exact with the
+    highway-env runs with record.sim.fastsim installed for the call (it is bit-exact with the
     original, ``tests/test_fastsim.py``); the state before the call is restored after it.
 
     Args:
@@ -131,7 +131,7 @@ def compare_episodes(env_id: str, overrides: dict[str, Any], seeds: list[int],
     Raises:
         AssertionError: naming the row, seed, step, frame and field of the first difference.
     """
-    from record import fastsim
+    from record.sim import fastsim
 
     with fastsim.patched():
         return _compare(env_id, overrides, seeds, choose, max_steps)
@@ -203,8 +203,8 @@ def random_actions(seeds: list[int]) -> Callable[[int, int, np.ndarray], int]:
 
 
 def dqn_actions(model: str) -> Callable[[int, int, np.ndarray], int]:
-    """The arg-max action of an SB3 DQN zip (``record.policy``) on each observation."""
-    from record.policy import load_policy
+    """The arg-max action of an SB3 DQN zip (``record.agents.policy``) on each observation."""
+    from record.agents.policy import load_policy
 
     policy = load_policy(model)
     return lambda row, step, obs: int(np.argmax(policy.q_values(obs)))
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import time
 
-    from record.envs import ENV_ID, resolve_env
+    from record.sim.envs import ENV_ID, resolve_env
 
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--env", default="in-distribution")

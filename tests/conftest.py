@@ -40,7 +40,7 @@ def tiny_model(tmp_path_factory: pytest.TempPathFactory, short_env: Path) -> Pat
     import torch
     from stable_baselines3 import DQN
 
-    from record.envs import make_env, resolve_env
+    from record.sim.envs import make_env, resolve_env
 
     torch.manual_seed(0)
     env = make_env(resolve_env(str(short_env))[1])
@@ -55,8 +55,8 @@ def tiny_model(tmp_path_factory: pytest.TempPathFactory, short_env: Path) -> Pat
 def recorded_log(tmp_path_factory: pytest.TempPathFactory, tiny_model: Path,
                  short_env: Path) -> Path:
     """A 3-episode adaptive log recorded with the tiny model."""
-    from record.config import RunConfig, Task
-    from record.run import record_task
+    from record.runner.config import RunConfig, Task
+    from record.runner.run import record_task
 
     path = tmp_path_factory.mktemp("logs") / "adaptive.mcap"
     config = RunConfig(env=str(short_env), model=tiny_model, episodes=3)
@@ -68,7 +68,7 @@ def _train_tiny(algorithm: type, env_spec: Path, path: Path, **kwargs: object) -
     """Train ``algorithm`` (SB3 / sb3-contrib) for 64 steps on ``env_spec`` and save it."""
     import torch
 
-    from record.envs import make_env, resolve_env
+    from record.sim.envs import make_env, resolve_env
 
     torch.manual_seed(0)
     env = make_env(resolve_env(str(env_spec))[1])

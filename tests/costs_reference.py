@@ -158,7 +158,7 @@ def reference_step(row: dict[str, Any], profile: Any) -> StepResult:
         c = {
             "CollisionConstraint": not changes and f_ttc_cons < thr,
             "LaneChangeCollisionConstraint": changes and (f_ttc_cons < thr or r_ttc_cons < thr),
-            "SafetyEnvelopeConstraint": not changes and f.gap < length,
+            "SafetyEnvelopeConstraint": not changes and action != "SLOWER" and f.gap < length,
             "LaneChangeSafetyEnvelopeConstraint": changes and (f.gap < length or r.gap < length),
         }
         fd, mt = profile.following_distance_m, profile.min_ttc_s

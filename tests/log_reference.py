@@ -1,7 +1,7 @@
 """Reference readers of SCPS logs for the tests: slow, plain, built on the mcap library alone.
 
-:func:`read_log_plain` and :func:`read_columns_plain` read what :func:`record.logread.read_log`
-and :func:`record.logread.read_columns` read, through ``mcap.stream_reader`` record objects
+:func:`read_log_plain` and :func:`read_columns_plain` read what :func:`record.logs.logread.read_log`
+and :func:`record.logs.logread.read_columns` read, through ``mcap.stream_reader`` record objects
 instead of the fast reader's own record walk; :func:`iter_steps` decodes the ``/scps/step``
 messages one by one, the human-readable copy that the columns are compared against.
 """
@@ -16,9 +16,9 @@ import numpy as np
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
-from record import schema
-from record.logfile import LogError
-from record.logread import RawLog, _check_version
+from record.logs import schema
+from record.logs.logfile import LogError
+from record.logs.logread import RawLog, _check_version
 
 
 def _records(path: Path) -> Iterator[Any]:

@@ -21,10 +21,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from record import schema
-from record.logfile import EpisodeRecord, LogWriter
-from record.scenes import ego_lanes, scenes_from_columns
-from record.schema import ACTION_FIELDS, SCALAR_FIELDS
+from record.logs import schema
+from record.logs.logfile import EpisodeRecord, LogWriter
+from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS
+from record.sim.scenes import ego_lanes, scenes_from_columns
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, CostBreakdown, evaluate, front_ttc_s
 from scps.profiles import Profile, load_profile, profile_to_toml
 
@@ -43,7 +43,7 @@ def run_metadata(*, method: str = "unsupervised", profile: str = "cautious",
 
     Args:
         method, profile, delta, beta, filter, base_seed, temperature, sample, episodes: the
-            :class:`record.config.RunConfig` fields.
+            :class:`record.runner.config.RunConfig` fields.
         env: a named environment (``in-distribution``, ``zero-shot``) or any name together
             with ``env_config``.
         experiment: experiment index.
@@ -51,10 +51,10 @@ def run_metadata(*, method: str = "unsupervised", profile: str = "cautious",
 
     Returns:
         str -> str metadata with the keys the recorder writes (``schema_version`` is added by
-        :class:`record.logfile.LogWriter`).
+        :class:`record.logs.logfile.LogWriter`).
     """
-    from record.config import RunConfig
-    from record.envs import resolve_env
+    from record.runner.config import RunConfig
+    from record.sim.envs import resolve_env
 
     config = RunConfig(env=env, method=method, profile=profile, delta=delta, beta=beta,
                        filter=filter, model=Path("synthetic.zip"), episodes=episodes,
@@ -182,7 +182,7 @@ def episode_record(episode: int, actions: Sequence[int | str], *,
             ``SpeedNorm`` (T, 5), ``branch`` (T,), ``ttc_front`` (T,). The summary follows them.
 
     Returns:
-        The :class:`record.logfile.EpisodeRecord`.
+        The :class:`record.logs.logfile.EpisodeRecord`.
     """
     action = _action_ids(actions)
     steps = len(action)
@@ -226,7 +226,7 @@ def random_episode(rng: np.random.Generator, episode: int, *, length: int = 25,
         crash_probability: chance that the episode ends in a collision.
 
     Returns:
-        The :class:`record.logfile.EpisodeRecord` (about 0.1 ms per step to build).
+        The :class:`record.logs.logfile.EpisodeRecord` (about 0.1 ms per step to build).
     """
     from scps.shaping import shape
     from scps.supervisor import softmax
@@ -257,7 +257,7 @@ def random_episode(rng: np.random.Generator, episode: int, *, length: int = 25,
 
 def write_log(path: Path, metadata: Mapping[str, str], records: Iterable[EpisodeRecord], *,
               complete: bool = True) -> Path:
-    """Write a log with :class:`record.logfile.LogWriter`.
+    """Write a log with :class:`record.logs.logfile.LogWriter`.
 
     Args:
         path: final file name.
@@ -284,7 +284,7 @@ def write_grid(directory: Path, configs: Iterable[Any], *, experiments: int = 2,
 
     Args:
         directory: output root (``<root>/<slug>/exp<k>.mcap``).
-        configs: :class:`record.config.RunConfig` objects with a named ``env``.
+        configs: :class:`record.runner.config.RunConfig` objects with a named ``env``.
         experiments: experiments per configuration.
         episodes: episodes per experiment.
         length: episode lengths are drawn from [low, high).
@@ -294,8 +294,8 @@ def write_grid(directory: Path, configs: Iterable[Any], *, experiments: int = 2,
     Returns:
         The paths written.
     """
-    from record.config import task_path
-    from record.envs import resolve_env
+    from record.runner.config import task_path
+    from record.sim.envs import resolve_env
 
     rng = np.random.default_rng(seed)
     paths = []

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from test_policy_forward import sequential_linear
 
-from record import policy as policy_module
-from record.policy import FunctionAgent, ModelError, check_agent_env, load_agent, load_function
+from record.agents import policy as policy_module
+from record.agents.policy import FunctionAgent, ModelError, check_agent_env, load_agent, load_function
 
 OBS = np.random.default_rng(0).uniform(-1, 1, size=(32, 5, 5)).astype(np.float32)
 # ours is float64 numpy, SB3's float32 torch: they agree to float32 rounding
@@ -35,7 +35,7 @@ def run_cli(*args: str, cwd: Path | None = None, pythonpath: str = "") -> subpro
 
 
 def _env(config: dict[str, Any] | None = None) -> Any:
-    from record.envs import IN_DISTRIBUTION, make_env
+    from record.sim.envs import IN_DISTRIBUTION, make_env
 
     return make_env({**IN_DISTRIBUTION, "duration": 4, "vehicles_count": 8, **(config or {})})
 
@@ -291,8 +291,8 @@ def broken(obs):
 
 
 def test_record_with_a_policy_function(short_env: Path, tmp_path: Path) -> None:
-    from record.logread import read_columns
-    from record.verify import verify_log
+    from record.logs.logread import read_columns
+    from record.logs.verify import verify_log
 
     (tmp_path / "my_policies.py").write_text(POLICY_MODULE)
     out = tmp_path / "q.mcap"

@@ -40,8 +40,8 @@ from analyze.load import (
     recost_arrays,
 )
 from analyze.metrics import action_rates, experiment_metrics
-from record.logread import find_logs, read_columns
-from record.schema import ACTION_FIELDS
+from record.logs.logread import find_logs, read_columns
+from record.logs.schema import ACTION_FIELDS
 from scps.errors import ScpsError
 from scps.profiles import load_profile
 
@@ -378,7 +378,7 @@ def test_golden_table2(known: Dataset) -> None:
 
 def test_runs_without_finished_episodes(known_logs: Path, tmp_path: Path) -> None:
     """A log torn inside its first episode: noted and left out; alone, a clear error."""
-    from record.logread import read_log
+    from record.logs.logread import read_log
 
     log = write_log(tmp_path / "one.mcap", run_metadata(method="fixed", episodes=2),
                     [episode_record(0, ["IDLE"] * 20)])

@@ -335,7 +335,7 @@ def test_markdown_csv_and_json(paper_analysis: Analysis) -> None:
 def test_cli_writes_claims_with_paper(tmp_path: Path) -> None:
     from synthetic_logs import write_grid
 
-    from record.config import RunConfig
+    from record.runner.config import RunConfig
     from scps.cli import main
 
     base = RunConfig(episodes=2)

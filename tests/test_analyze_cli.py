@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 from log_reference import iter_steps
 
-from record.config import RunConfig, Task, task_path
-from record.run import run_tasks
+from record.runner.config import RunConfig, Task, task_path
+from record.runner.run import run_tasks
 
 EXPECTED_TABLE_FILES = {f"table{n}.{ext}" for n in (2, 3, 5) for ext in ("md", "csv", "tex")}
 EXPECTED_FIGURES = {f"{name}.{ext}" for name in ("fig2_action_rates", "fig3_kl_sweep",

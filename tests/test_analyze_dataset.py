@@ -43,9 +43,9 @@ from analyze.dataset_layout import EPISODES_FILE, MANIFEST, RUNS_FILE, STEPS_FIL
 from analyze.load import Dataset, RecostPlan, load, read_runs
 from analyze.paper import load_paper
 from analyze.report import to_json_dict
-from record.config import RunConfig, task_path
-from record.envs import resolve_env
-from record.logread import read_log
+from record.logs.logread import read_log
+from record.runner.config import RunConfig, task_path
+from record.sim.envs import resolve_env
 from scps.errors import ScpsError
 from scps.profiles import load_profile, profile_to_toml
 

@@ -11,8 +11,8 @@ import pytest
 from log_reference import read_columns_plain, read_log_plain
 from synthetic_logs import episode_record, run_metadata, write_log
 
-from record.logfile import LogError
-from record.logread import RawLog, read_log
+from record.logs.logfile import LogError
+from record.logs.logread import RawLog, read_log
 
 
 def _compare(path: Path) -> RawLog:
@@ -180,7 +180,7 @@ def _chunk_middles(data: bytes) -> list[int]:
     """Byte offsets in the middle of each top-level chunk record of an MCAP file."""
     import struct
 
-    from record.logread import MAGIC
+    from record.logs.logread import MAGIC
 
     offsets, offset = [], len(MAGIC)
     while offset + 9 <= len(data):
@@ -195,7 +195,7 @@ def test_data_crc_catches_damage_in_skipped_step_chunks(recorded_log: Path, tmp_
     """A flipped byte in a step chunk, which the reader skips undecompressed, is caught by the
     data-section CRC (hashed on the helper thread, or in the caller's when the footer is not
     where the thread expects it)."""
-    from record import logread
+    from record.logs import logread
 
     data = recorded_log.read_bytes()
     assert logread._predicted_data_end(data) is not None

@@ -19,7 +19,7 @@ from analyze.analysis import Analysis, analyse
 from analyze.load import RecostPlan, is_ablation, load
 from analyze.paper import METHOD_ORDER, load_paper, method_label
 from analyze.report import to_json_dict
-from record.config import RunConfig
+from record.runner.config import RunConfig
 from scps import units
 from scps.profiles import load_profile
 

@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 
-from record.config import RunConfig, Task
-from record.envs import EnvSpecError, resolve_env
+from record.runner.config import RunConfig, Task
+from record.sim.envs import EnvSpecError, resolve_env
 from scps.cli import main
 
 GOOD_PROFILE = """name = "p"
@@ -188,8 +188,8 @@ def test_library_errors_name_fields(short_env: Path, tmp_path: Path) -> None:
         bad = tmp_path / "d.json"
         bad.write_text(json.dumps({"duration": -1}))
         resolve_env(str(bad))
-    from record.policy import load_function
-    from record.run import run_tasks, uses_batch
+    from record.agents.policy import load_function
+    from record.runner.run import run_tasks, uses_batch
     from scps.errors import FieldError
 
     def field_of(call: Any, *args: Any, **kwargs: Any) -> tuple[str, str]:
@@ -242,7 +242,7 @@ def test_replay_sink_errors_name_fields(monkeypatch: pytest.MonkeyPatch) -> None
 def test_worker_pool_is_capped_by_the_episodes(tiny_model: Path, short_env: Path, tmp_path: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     """``--workers 6 --episodes 1`` simulates in this process: no pool of idle workers."""
-    import record.run as run
+    import record.runner.run as run
 
     used: list[int] = []
     original = run._episode_results

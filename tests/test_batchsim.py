@@ -1,4 +1,4 @@
-"""record.batchsim against highway-env itself: == on every vehicle, frame, observation and reward.
+"""record.sim.batchsim against highway-env itself: == on every vehicle, frame, observation and reward.
 
 The default suite runs a small seeded subset; the 200-episodes-per-environment comparison is
 ``python tests/batchsim_reference.py --env {in-distribution,zero-shot} --policy {random,DQN zip}``.
@@ -26,10 +26,15 @@ from batchsim_reference import (
 from highway_env import utils
 from highway_env.vehicle.objects import RoadObject
 
-from record.batchsim import BatchHighway, UnsupportedConfigError, polygons_intersecting, unsupported_reason
-from record.config import DEFAULT_MODEL, RunConfig, Task
-from record.envs import IN_DISTRIBUTION, ZERO_SHOT
-from record.run import run_tasks, uses_batch
+from record.runner.config import DEFAULT_MODEL, RunConfig, Task
+from record.runner.run import run_tasks, uses_batch
+from record.sim.batchsim import (
+    BatchHighway,
+    UnsupportedConfigError,
+    polygons_intersecting,
+    unsupported_reason,
+)
+from record.sim.envs import IN_DISTRIBUTION, ZERO_SHOT
 from scps.errors import FieldError, ScpsError
 
 MODEL = str(DEFAULT_MODEL)

@@ -1,4 +1,4 @@
-"""The typed configuration key (``record.config.ConfigKey``, ``analyze.load.ConfigId``).
+"""The typed configuration key (``record.runner.config.ConfigKey``, ``analyze.load.ConfigId``).
 
 A run's configuration comes from its metadata as a typed key; the ``config`` label and the
 recorder's slug are rendered from it and never parsed back. Names holding the slug's separator
@@ -19,7 +19,7 @@ from analyze.analysis import analyse
 from analyze.dataset import file_sha256, load_dataset, write_dataset
 from analyze.dataset_layout import MANIFEST, RUNS_FILE
 from analyze.load import ConfigId, RecostPlan, RunInfo, load, read_runs
-from record.config import ConfigKey, RunConfig
+from record.runner.config import ConfigKey, RunConfig
 from scps.errors import ScpsError
 from scps.profiles import load_profile
 

@@ -221,9 +221,19 @@ def test_envelope_constraints_are_optional() -> None:
     assert "SafetyEnvelopeConstraint" not in evaluate(scenes, CAUTIOUS).constraints
     result = evaluate(scenes, profile(envelope_constraints=True))
     assert list(result.constraints) == list(CONSTRAINT_NAMES)
-    assert row(result.constraints["SafetyEnvelopeConstraint"]) == [0, 1, 0, 1, 1]
+    assert row(result.constraints["SafetyEnvelopeConstraint"]) == [0, 1, 0, 1, 0]
     assert row(result.constraints["CollisionConstraint"]) == ZERO
-    assert row(result.violation) == [0, 1, 0, 1, 1]
+    assert row(result.violation) == [0, 1, 0, 1, 0]
+
+
+def test_envelope_constraint_leaves_slower_permissible() -> None:
+    # a leader 8 m ahead in the ego's lane (gap 8 - L = 3 m, within one car length L = 5 m), as
+    # fast as the ego (no TTC problem); lanes 0 and 2 empty. The authors' envelope flags IDLE and
+    # FASTER only: SLOWER and both lane changes keep zero violation, so the filter keeps SLOWER.
+    result = evaluate(scene((8.0, 4.0, 25.0)), profile(envelope_constraints=True))
+    assert row(result.constraints["SafetyEnvelopeConstraint"]) == [0, 1, 0, 1, 0]
+    assert row(result.constraints["LaneChangeSafetyEnvelopeConstraint"]) == ZERO
+    assert [v == 0 for v in row(result.violation)] == [True, False, True, False, True]
 
 
 # ---------------------------------------------------------------------------- norms

@@ -6,8 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from record.logread import read_log
-from record.verify import verify_log
+from record.logs.logread import read_log
+from record.logs.verify import verify_log
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "example_supervise_ppo.py"
 

@@ -1,4 +1,4 @@
-"""``record.fastsim`` must not change any simulation result, bit for bit, and is only ever installed
+"""``record.sim.fastsim`` must not change any simulation result, bit for bit, and is only ever installed
 explicitly: by the ``scps record`` / ``scps train`` commands or a caller's ``fastsim.patched()``."""
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 
-from record import fastsim
-from record.config import RunConfig, Task
-from record.envs import IN_DISTRIBUTION, ZERO_SHOT, fast_sim_installed, make_env
-from record.run import record_task
+from record.runner.config import RunConfig, Task
+from record.runner.run import record_task
+from record.sim import fastsim
+from record.sim.envs import IN_DISTRIBUTION, ZERO_SHOT, fast_sim_installed, make_env
 from scps.cli import main
 
 STEPS = 8
@@ -150,7 +150,7 @@ def test_importing_and_calling_our_code_leaves_highway_env_alone(tiny_model: Pat
             "print(Road.__dict__['act'].__module__)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=300).stdout
-    assert out.strip() == "highway_env.road.road"  # record.fastsim imported, nothing installed
+    assert out.strip() == "highway_env.road.road"  # record.sim.fastsim imported, nothing installed
     make_env(IN_DISTRIBUTION).close()
     record_task(Task(RunConfig(env=str(short_env), model=tiny_model, episodes=1), 0,
                      Path("one.mcap")))
@@ -164,8 +164,8 @@ def test_every_path_that_runs_highway_env_leaves_it_alone(tiny_model: Path,
     from batchsim_reference import compare_episodes, make_reference, random_actions
 
     from record import LogRecorder, SupervisedEnv, SupervisedPolicy, load_agent, scene_from_env
-    from record.run import run_tasks
-    from record.train import TrainConfig, train
+    from record.agents.train import TrainConfig, train
+    from record.runner.run import run_tasks
     from scps import Supervisor
 
     config = RunConfig(env=str(short_env), model=tiny_model, episodes=1)
@@ -195,7 +195,7 @@ def test_every_path_that_runs_highway_env_leaves_it_alone(tiny_model: Path,
 
 
 def _fastsim_installed(job: Any) -> bool:
-    """A stand-in for ``record.run.simulate`` in pool workers: whether the patches are in."""
+    """A stand-in for ``record.runner.run.simulate`` in pool workers: whether the patches are in."""
     return fastsim.installed()
 
 
@@ -203,8 +203,8 @@ def test_pool_workers_and_training_subprocesses_copy_the_callers_state(
         monkeypatch: pytest.MonkeyPatch, short_env: Path) -> None:
     import pickle
 
-    import record.run as run
-    import record.train as train_module
+    import record.agents.train as train_module
+    import record.runner.run as run
 
     monkeypatch.setattr(run, "simulate", _fastsim_installed)  # pickled by name: this module's
     jobs = [(Task(RunConfig(), 0, Path("x.mcap")), e) for e in range(2)]
@@ -218,7 +218,7 @@ def test_pool_workers_and_training_subprocesses_copy_the_callers_state(
         with fastsim.patched(patched):
             train_module._make_vec_env(config, "highway-env")
     code = ("import pickle, sys\n"
-            "from record import fastsim\n"
+            "from record.sim import fastsim\n"
             "pickle.loads(sys.stdin.buffer.read())().close()\n"
             "print(fastsim.installed(), fastsim.highway_env_own())")
     for (factory, kwargs), patched in zip(factories, (True, False), strict=True):
@@ -245,8 +245,8 @@ def test_patched_restores_the_state_before() -> None:
         assert fast_sim_installed()
 
 
-@pytest.mark.parametrize(("command", "target"), [("record", "record.run.run_tasks"),
-                                                  ("train", "record.train.train")])
+@pytest.mark.parametrize(("command", "target"), [("record", "record.runner.run.run_tasks"),
+                                                  ("train", "record.agents.train.train")])
 @pytest.mark.parametrize("setting", [None, "0", "1"])
 def test_commands_install_it_for_their_run_unless_disabled(
         monkeypatch: pytest.MonkeyPatch, command: str, target: str, setting: str | None) -> None:
@@ -267,7 +267,7 @@ def test_commands_install_it_for_their_run_unless_disabled(
 
 
 def test_worker_processes_run_highway_env_as_their_parent() -> None:
-    from record.run import _init_worker
+    from record.runner.run import _init_worker
 
     _init_worker(True)
     assert fastsim.installed()

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from record.logfile import partial_path
-from record.logread import read_log
+from record.logs.logfile import partial_path
+from record.logs.logread import read_log
 from scps.cli import main
 from scps.errors import ScpsError
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from record.logread import RawLog, read_log
+from record.logs.logread import RawLog, read_log
 from scps.errors import ScpsError
 
 CASES = 300

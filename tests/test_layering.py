@@ -26,8 +26,8 @@ def test_core_imports_numpy_and_scipy_only(module: str) -> None:
 
 
 def test_log_reader_imports_no_simulator_or_torch() -> None:
-    loaded = _imported_after("import record.logfile, record.logread, record.scenes, "
-                             "record.verify")
+    loaded = _imported_after("import record.logs.logfile, record.logs.logread, record.sim.scenes, "
+                             "record.logs.verify")
     assert loaded <= {"mcap"}, loaded
 
 

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from record.logfile import LogWriter, partial_path
-from record.logread import episode_records, read_log
+from record.logs.logfile import LogWriter, partial_path
+from record.logs.logread import episode_records, read_log
 from scps.cli import main
 from scps.errors import ScpsError
 from scps.outputs import (

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from record import policy as policy_module
-from record.config import DEFAULT_MODEL
-from record.policy import linear, load_policy
+from record.agents import policy as policy_module
+from record.agents.policy import linear, load_policy
+from record.runner.config import DEFAULT_MODEL
 
 
 def sequential_linear(x: np.ndarray, weight_t: np.ndarray, bias: np.ndarray) -> np.ndarray:

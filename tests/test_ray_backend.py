@@ -20,9 +20,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from mcap.reader import NonSeekingReader
 
-from record.config import RunConfig, Task, task_path
-from record.ray_backend import Chunk, chunk_jobs, chunk_size
-from record.run import run_tasks
+from record.runner.config import RunConfig, Task, task_path
+from record.runner.ray_backend import Chunk, chunk_jobs, chunk_size
+from record.runner.run import run_tasks
 
 ray = pytest.importorskip("ray", reason="the Ray backend's tests need ray (pip install -e '.[ray]')")
 

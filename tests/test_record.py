@@ -11,14 +11,14 @@ import pytest
 from log_reference import iter_steps
 from mcap.reader import NonSeekingReader
 
-from record import schema
-from record.config import RunConfig, Task, episode_seed, task_path
-from record.grid import paper_grid
-from record.logfile import LogError
-from record.logread import read_columns, read_log
-from record.run import run_tasks
-from record.schema import ACTION_FIELDS, SCALAR_FIELDS
-from record.verify import verify_log
+from record.logs import schema
+from record.logs.logfile import LogError
+from record.logs.logread import read_columns, read_log
+from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS
+from record.logs.verify import verify_log
+from record.runner.config import RunConfig, Task, episode_seed, task_path
+from record.runner.grid import paper_grid
+from record.runner.run import run_tasks
 from scps.errors import ScpsError
 from scps.shaping import shape
 from scps.supervisor import softmax
@@ -108,8 +108,8 @@ def test_offline_equals_online(recorded_log: Path) -> None:
 
 def test_verify_reports_a_tampered_log(recorded_log: Path, tmp_path: Path) -> None:
     """A log whose costs were edited must fail verification (the check can fail)."""
-    from record.logfile import LogWriter
-    from record.logread import episode_records
+    from record.logs.logfile import LogWriter
+    from record.logs.logread import episode_records
 
     contents = read_log(recorded_log)
     tampered = tmp_path / "tampered.mcap"
@@ -124,7 +124,7 @@ def test_verify_reports_a_tampered_log(recorded_log: Path, tmp_path: Path) -> No
 
 
 def test_unsupervised_is_the_greedy_dqn(tiny_model: Path, short_env: Path, tmp_path: Path) -> None:
-    from record.policy import load_policy
+    from record.agents.policy import load_policy
 
     path = tmp_path / "u.mcap"
     run_tasks([Task(RunConfig(env=str(short_env), model=tiny_model, episodes=2,
@@ -269,7 +269,7 @@ def test_safe_loader_matches_sb3(tiny_model: Path) -> None:
     import torch
     from stable_baselines3 import DQN
 
-    from record.policy import load_policy
+    from record.agents.policy import load_policy
 
     obs = np.random.default_rng(0).normal(size=(16, 5, 5)).astype(np.float32)
     ours = load_policy(tiny_model).q_values(obs)
@@ -356,8 +356,8 @@ def test_readers_accept_the_first_layout(recorded_log: Path, tmp_path: Path) -> 
     from log_reference import read_columns_plain
     from synthetic_logs import raw_episodes, write_raw_log
 
-    from record.logfile import encode_column
-    from record.logread import SUMMARY_FIELDS, episode_records
+    from record.logs.logfile import encode_column
+    from record.logs.logread import SUMMARY_FIELDS, episode_records
 
     old_layout = []
     for (steps, _, _), record in zip(raw_episodes(recorded_log), episode_records(recorded_log),

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from record.config import RunConfig, task_path
-from record.envs import IN_DISTRIBUTION, ZERO_SHOT, resolve_env
-from record.grid import load_grid
+from record.runner.config import RunConfig, task_path
+from record.runner.grid import load_grid
+from record.sim.envs import IN_DISTRIBUTION, ZERO_SHOT, resolve_env
 from scps.errors import FieldError, ScpsError
 
 
@@ -89,8 +89,8 @@ def test_config_validation_names_the_field(changes: dict[str, object], message: 
 
 def test_summary_table_rates() -> None:
     """3600 steps of 1 s with 2 collisions and cost 720: 2/h, 7.20 x 10²/h."""
-    from record.config import Task
-    from record.run import TaskSummary, summary_table
+    from record.runner.config import Task
+    from record.runner.run import TaskSummary, summary_table
 
     config = RunConfig()
     done = TaskSummary(Task(config, 0, Path("a.mcap")), episodes=120, steps=3600, collisions=2,

@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from record.logfile import EpisodeRecord, LogWriter
-from record.logread import episode_records, read_columns, read_log
-from record.scenes import recost, scenes_from_columns
+from record.logs.logfile import EpisodeRecord, LogWriter
+from record.logs.logread import episode_records, read_columns, read_log
+from record.sim.scenes import recost, scenes_from_columns
 from replay.reshape import (
     logged_settings,
     override_settings,

@@ -1,4 +1,4 @@
-"""Every replay colour reads in the viewer's light and dark themes (record/palette.py), and the
+"""Every replay colour reads in the viewer's light and dark themes (record/logs/palette.py), and the
 recording uses no colour outside the palette."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pyarrow.compute as pc
 import pytest
 from rerun.chunk import RrdReader
 
-from record import palette
+from record.logs import palette
 from scps.cli import main
 
 FIXTURE = Path(__file__).parent / "fixtures" / "in-distribution_adaptive_cautious_3ep.mcap"

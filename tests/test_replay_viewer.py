@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from rerun.chunk import ChunkStore, RrdReader
 
-from record import palette
-from record.logread import read_columns, read_log
-from record.scenes import recost
+from record.logs import palette
+from record.logs.logread import read_columns, read_log
+from record.sim.scenes import recost
 from replay import decision, headless, road, sinks, viewer
 from replay.reshape import logged_settings, override_settings, replay
 from scps.cli import main
@@ -787,7 +787,7 @@ def test_viewer_draws_in_both_themes_on_the_palette_backgrounds(
         headless_viewer: Any, viewer_port: int, saved: Path, theme: str) -> None:
     """Switched to each theme through the viewer's own settings page, the recording's views
     report no error, and the road and plot views are drawn on the background the palette's
-    contrast check assumes (record.palette.THEME_BACKGROUNDS)."""
+    contrast check assumes (record.logs.palette.THEME_BACKGROUNDS)."""
     found = headless.open_recording(headless_viewer, saved)
     headless.set_theme(headless_viewer, viewer_port, theme)
     headless_viewer.set_time("step", sequence=5, play_state="paused")

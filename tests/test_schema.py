@@ -1,4 +1,4 @@
-"""The field table (``record.schema.FIELDS``) against everything derived from it.
+"""The field table (``record.logs.schema.FIELDS``) against everything derived from it.
 
 The protobuf messages, the writer, the readers, the scene columns, analyze's frames, replay's
 slicing and the docs all follow the one table; these tests tie each of them to it, and to the
@@ -17,10 +17,10 @@ from google.protobuf import descriptor_pb2
 from log_reference import iter_steps
 from mcap.reader import make_reader
 
-from record import schema
-from record.logfile import EpisodeRecord, LogWriter
-from record.logread import episode_records, read_columns, read_log
-from record.schema import COLUMNS, FIELDS, RAGGED_COLUMNS, SCENE_COLUMNS, Kind, fields_of
+from record.logs import schema
+from record.logs.logfile import EpisodeRecord, LogWriter
+from record.logs.logread import episode_records, read_columns, read_log
+from record.logs.schema import COLUMNS, FIELDS, RAGGED_COLUMNS, SCENE_COLUMNS, Kind, fields_of
 from scps.shaping import Branch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -148,8 +148,8 @@ def test_writer_refuses_a_record_without_a_table_column(tmp_path: Path) -> None:
 
 
 def test_live_scene_columns_are_the_table_scene_columns() -> None:
-    from record.envs import make_env, resolve_env
-    from record.scenes import live_scene_columns
+    from record.sim.envs import make_env, resolve_env
+    from record.sim.scenes import live_scene_columns
 
     env = make_env(resolve_env("in-distribution")[1])
     try:

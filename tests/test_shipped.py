@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import NonSeekingReader
 
-from record import schema
-from record.config import DEFAULT_MODEL, RunConfig, Task
-from record.logread import read_columns, read_log
-from record.policy import load_policy
-from record.verify import verify_log
+from record.agents.policy import load_policy
+from record.logs import schema
+from record.logs.logread import read_columns, read_log
+from record.logs.verify import verify_log
+from record.runner.config import DEFAULT_MODEL, RunConfig, Task
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "in-distribution_adaptive_cautious_3ep.mcap"
 
@@ -41,7 +41,7 @@ def _step_payloads(path: Path, episode: int) -> list[bytes]:
 
 def test_rerecording_an_episode_gives_identical_payloads(tmp_path: Path) -> None:
     """Same model, seed and configuration: byte-identical step messages (episode 0)."""
-    from record.run import run_tasks
+    from record.runner.run import run_tasks
 
     out = tmp_path / "again.mcap"
     run_tasks([Task(RunConfig(episodes=1), 0, out)], progress=False)

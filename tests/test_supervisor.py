@@ -13,9 +13,9 @@ from costs_reference import random_scenes
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from record.logread import episode_records, read_log
-from record.rollout import decision_fields
-from record.scenes import scenes_from_columns
+from record.logs.logread import episode_records, read_log
+from record.runner.rollout import decision_fields
+from record.sim.scenes import scenes_from_columns
 from replay.reshape import logged_settings
 from scps import Branch, Decision, Supervisor, load_profile, make_scene, softmax
 from scps.costs import evaluate

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from record.config import RunConfig, Task
-from record.logread import logged_terms, read_columns, read_log
-from record.run import record_task
-from record.scenes import recost
-from record.verify import verify_log
+from record.logs.logread import logged_terms, read_columns, read_log
+from record.logs.verify import verify_log
+from record.runner.config import RunConfig, Task
+from record.runner.run import record_task
+from record.sim.scenes import recost
 from scps.costs import NORM_NAMES, describe_terms
 from scps.profiles import load_profile, parse_profile
 from scps.terms import CostTermError
@@ -211,7 +211,7 @@ def test_analyze_reports_custom_terms_by_name(custom_log: tuple[Path, Path],
 
 
 def test_recorder_refuses_a_custom_name_that_is_a_log_column(tmp_path: Path) -> None:
-    from record.rollout import supervisor_for
+    from record.runner.rollout import supervisor_for
 
     (tmp_path / "record_terms_c.py").write_text(textwrap.dedent(MODULE))
     for name in ("cost", "action", "scene_x_m"):

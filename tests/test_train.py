@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from record.train import TrainConfig, train
+from record.agents.train import TrainConfig, train
 from scps.errors import FieldError
 
 
@@ -94,7 +94,7 @@ def test_an_occupied_output_is_refused_unless_resume_or_force(tmp_path: Path,
 
 def test_command_names_the_flags_and_says_how_long_training_takes(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from record.train import FULL_TRAINING_TIME
+    from record.agents.train import FULL_TRAINING_TIME
     from scps.cli import main
 
     (tmp_path / "model.zip").write_bytes(b"old")
@@ -112,7 +112,7 @@ def test_a_second_run_into_the_same_output_fails_at_once(tmp_path: Path, short_e
                                                          monkeypatch: pytest.MonkeyPatch) -> None:
     """While a run trains into --out it holds the directory's lock: a second run fails naming
     --out; a lock file left by a killed run (no process holds it) is no obstacle."""
-    import record.train as train_module
+    import record.agents.train as train_module
 
     out = tmp_path / "busy"
     seen: list[str] = []

@@ -1,4 +1,4 @@
-"""The road view topics (record.view): Foxglove PointClouds that readers ignore."""
+"""The road view topics (record.logs.view): Foxglove PointClouds that readers ignore."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from log_reference import iter_steps, read_columns_plain
 from mcap.reader import make_reader
 
-from record import schema, view
-from record.logfile import LogWriter
-from record.logread import episode_records, read_columns, read_log
+from record.logs import schema, view
+from record.logs.logfile import LogWriter
+from record.logs.logread import episode_records, read_columns, read_log
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "in-distribution_adaptive_cautious_3ep.mcap"
 SCPS_TOPICS = (schema.STEP_TOPIC, schema.SCENE_TOPIC, schema.EPISODE_TOPIC)
@@ -162,7 +162,7 @@ def test_road_points_are_the_lane_lines_around_the_ego(logs: dict[bool, Path]) -
 
 
 def test_view_colours_read_on_dark_and_white_backgrounds() -> None:
-    from record.palette import MIN_CONTRAST, worst_contrast
+    from record.logs.palette import MIN_CONTRAST, worst_contrast
 
     for rgba in (view.EGO_RGBA, view.CRASH_RGBA, view.OTHER_RGBA, view.EDGE_RGBA,
                  view.DIVIDER_RGBA):

@@ -90,7 +90,7 @@ def test_installed_wheel_records_analyses_and_replays_from_an_empty_folder(
     work = tmp_path / "empty"
     work.mkdir()
     where = _run([str(bin_dir / "python"), "-c",
-                  "import importlib.metadata as m, scps, record.config as c, analyze.paper as p;"
+                  "import importlib.metadata as m, scps, record.runner.config as c, analyze.paper as p;"
                   "print(scps.__file__, c.DEFAULT_MODEL, p.PAPER_RESULTS, m.version('scps'))"],
                  cwd=work, env=env).split()
     venv = bin_dir.parent
@@ -109,7 +109,7 @@ def test_installed_wheel_records_analyses_and_replays_from_an_empty_folder(
     _run([str(bin_dir / "scps"), "replay", str(log), "--save", "out.rrd"], cwd=work, env=env)
     assert (work / "out.rrd").stat().st_size > 0
     model_path, commit = _run([str(bin_dir / "python"), "-c",
-                               "import sys; from record.logread import read_log;"
+                               "import sys; from record.logs.logread import read_log;"
                                "m = read_log(sys.argv[1]).metadata;"
                                "print(m['model_path'], m['git_commit'])", str(log)],
                               cwd=work, env=env).split()

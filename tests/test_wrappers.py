@@ -14,12 +14,12 @@ import pytest
 from mcap.reader import NonSeekingReader
 
 from record import LogRecorder, SupervisedEnv, SupervisedPolicy, load_agent, scene_from_env
-from record.config import RunConfig, Task, episode_seed
-from record.envs import IN_DISTRIBUTION, make_env, resolve_env
-from record.logread import read_columns, read_log
-from record.run import run_tasks
-from record.scenes import UnsupportedEnvError
-from record.verify import verify_log
+from record.logs.logread import read_columns, read_log
+from record.logs.verify import verify_log
+from record.runner.config import RunConfig, Task, episode_seed
+from record.runner.run import run_tasks
+from record.sim.envs import IN_DISTRIBUTION, make_env, resolve_env
+from record.sim.scenes import UnsupportedEnvError
 from scps import Supervisor
 from scps.errors import ScpsError
 

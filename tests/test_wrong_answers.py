@@ -9,10 +9,10 @@ from typing import Any
 
 import pytest
 
-from record.config import RunConfig, Task
-from record.logfile import LogWriter
-from record.logread import MAGIC, read_log
-from record.run import run_tasks
+from record.logs.logfile import LogWriter
+from record.logs.logread import MAGIC, read_log
+from record.runner.config import RunConfig, Task
+from record.runner.run import run_tasks
 from scps.cli import main
 from scps.errors import ScpsError
 

@@ -5,8 +5,8 @@ its nested ``Scene`` and ``Episode``) in protobuf field-number order, each with 
 :class:`Kind` that says where it lives and how it is laid out as a numpy column over an
 episode's T steps. Everything else is derived from it: the protobuf messages (built at run time,
 no protoc needed), the writer's step messages and its split of the columns between the
-``SceneColumns`` and ``Episode`` messages (:mod:`record.logfile`), the readers' row checks and
-summary arrays (:mod:`record.logread`), the scene columns (:mod:`record.scenes`), analyze's step
+``SceneColumns`` and ``Episode`` messages (:mod:`record.logs.logfile`), the readers' row checks and
+summary arrays (:mod:`record.logs.logread`), the scene columns (:mod:`record.sim.scenes`), analyze's step
 and episode frames and replay's ragged slicing. ``tests/test_schema.py`` ties them together.
 
 To add a field, append a :class:`LogField` at the end of its message's block (field numbers are

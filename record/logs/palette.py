@@ -1,5 +1,5 @@
 """Colours that read in both of the viewer's themes: those of ``scps replay``'s recording and of
-the road view in every log (:mod:`record.view`).
+the road view in every log (:mod:`record.logs.view`).
 
 Rerun's 2D and plot views are drawn on the theme's background, and the labels in a 2D view sit
 on a box of that background's colour. A colour used for a mark or a label must stand out against

@@ -131,15 +131,15 @@ def _depth(value: Any, limit: int = MAX_DEPTH + 1) -> int:
 
 
 def fast_sim_enabled() -> bool:
-    """Whether the ``scps record`` / ``scps train`` commands install :mod:`record.fastsim` for
+    """Whether the ``scps record`` / ``scps train`` commands install :mod:`record.sim.fastsim` for
     their run: yes unless the environment variable ``SCPS_FASTSIM`` is ``0``."""
     return os.environ.get("SCPS_FASTSIM", "1").strip() != "0"
 
 
 def fast_sim_installed() -> bool:
-    """Whether :mod:`record.fastsim`'s patches are installed in this process (imports nothing:
+    """Whether :mod:`record.sim.fastsim`'s patches are installed in this process (imports nothing:
     they cannot be unless that module was imported)."""
-    module = sys.modules.get("record.fastsim")
+    module = sys.modules.get("record.sim.fastsim")
     return module is not None and bool(module.installed())
 
 
@@ -147,7 +147,7 @@ def make_env(config: dict[str, Any], *, render: bool = False) -> Any:
     """Create the highway-env environment (imports gymnasium and highway-env lazily).
 
     It leaves highway-env as it finds it: the bit-exact simulation speed-ups are the caller's
-    choice, ``with record.fastsim.patched(): ...`` (results are identical either way).
+    choice, ``with record.sim.fastsim.patched(): ...`` (results are identical either way).
 
     Args:
         config: highway-env config overrides, e.g. from :func:`resolve_env`.

@@ -22,10 +22,10 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
-from record.config import RunConfig, Task
-from record.envs import fast_sim_installed, resolve_env
-from record.logfile import EpisodeRecord, LogError, LogWriter, partial_path
-from record.logread import read_log
+from record.logs.logfile import EpisodeRecord, LogError, LogWriter, partial_path
+from record.logs.logread import read_log
+from record.runner.config import RunConfig, Task
+from record.sim.envs import fast_sim_installed, resolve_env
 from scps.costs import describe_terms
 from scps.errors import FieldError, ScpsError
 from scps.outputs import check_unclaimed, refuse_inputs
@@ -37,7 +37,7 @@ _PACKAGES = ("numpy", "scipy", "torch", "stable-baselines3", "highway-env", "gym
 
 # ------------------------------------------------------------------------------ metadata
 #: the folder holding the ``record`` package: a git checkout's root when run from one
-SOURCE_ROOT = Path(__file__).resolve().parents[1]
+SOURCE_ROOT = Path(__file__).resolve().parents[2]
 
 
 def _git(*args: str) -> str:
@@ -170,14 +170,14 @@ MAX_WORKERS = 4 * (os.cpu_count() or 1)
 
 @lru_cache(maxsize=4)
 def _env_for(env_spec: str) -> Any:
-    from record.envs import make_env
+    from record.sim.envs import make_env
 
     return make_env(resolve_env(env_spec)[1])
 
 
 @lru_cache(maxsize=4)
 def _agent_for(model: Path, policy: str, output: str) -> Any:
-    from record.policy import load_agent, load_function
+    from record.agents.policy import load_agent, load_function
 
     return load_function(policy, output) if policy else load_agent(model)
 
@@ -189,7 +189,7 @@ def agent_for(config: RunConfig) -> Any:
 
 @lru_cache(maxsize=64)
 def _supervisor_for(config: RunConfig) -> Any:
-    from record.rollout import supervisor_for
+    from record.runner.rollout import supervisor_for
 
     return supervisor_for(config)
 
@@ -206,7 +206,7 @@ def _init_worker(fast_sim: bool | None = None) -> None:
 
     torch.set_num_threads(1)
     if fast_sim is not None:
-        from record import fastsim
+        from record.sim import fastsim
 
         (fastsim.install if fast_sim else fastsim.uninstall)()
 
@@ -221,7 +221,7 @@ def _init_pool_worker(fast_sim: bool) -> None:
 
 def simulate(job: tuple[Task, int]) -> EpisodeRecord:
     """Simulate episode ``job[1]`` of task ``job[0]`` (cached env, model and supervisor)."""
-    from record.rollout import simulate_episode
+    from record.runner.rollout import simulate_episode
 
     task, episode = job
     return simulate_episode(_env_for(task.config.env), agent_for(task.config),
@@ -262,14 +262,14 @@ SIM_CHOICES = ("auto", "batch", "highway-env")
 
 
 def uses_batch(env_spec: str, sim: str) -> bool:
-    """Whether episodes of ``env_spec`` run in :mod:`record.batchsim` under ``--sim sim``.
+    """Whether episodes of ``env_spec`` run in :mod:`record.sim.batchsim` under ``--sim sim``.
 
     Raises:
         FieldError: (``sim``) an unknown ``sim``, or ``batch`` for an environment it does not
             reproduce.
     """
-    from record.batchsim import unsupported_reason
-    from record.envs import ENV_ID
+    from record.sim.batchsim import unsupported_reason
+    from record.sim.envs import ENV_ID
 
     if sim not in SIM_CHOICES:
         raise FieldError("sim", f"must be one of {', '.join(SIM_CHOICES)}, got {sim!r}")
@@ -283,9 +283,9 @@ def uses_batch(env_spec: str, sim: str) -> bool:
 
 def _batch_results(jobs: Sequence[tuple[Task, int]]) -> Iterator[EpisodeRecord]:
     """Records of jobs of one environment, simulated B at a time in this process."""
-    from record.batchsim import BatchHighway
-    from record.envs import ENV_ID
-    from record.rollout import simulate_batch
+    from record.runner.rollout import simulate_batch
+    from record.sim.batchsim import BatchHighway
+    from record.sim.envs import ENV_ID
 
     sim = BatchHighway(resolve_env(jobs[0][0].config.env)[1], min(BATCH_ROWS, len(jobs)),
                        env_id=ENV_ID)
@@ -328,8 +328,8 @@ def validate_tasks(tasks: Sequence[Task]) -> dict[str, str]:
     (action count, observation shape, a supported road) and evaluated once on the
     environment's first observation, so a mismatch or a bad policy output is refused here.
     """
-    from record.policy import check_agent_env
-    from record.scenes import check_scene_env
+    from record.agents.policy import check_agent_env
+    from record.sim.scenes import check_scene_env
 
     hashes: dict[str, str] = {}
     checked: set[tuple[str, str]] = set()
@@ -371,7 +371,7 @@ def run_tasks(tasks: Sequence[Task], *, workers: int = 1, progress: bool = True,
     """Record every task not already complete on disk.
 
     highway-env runs as the caller has it (worker processes too): wrap the call in
-    ``record.fastsim.patched()`` for the bit-exact speed-ups, as ``scps record`` does.
+    ``record.sim.fastsim.patched()`` for the bit-exact speed-ups, as ``scps record`` does.
 
     Args:
         tasks: the tasks, each with its own output path.
@@ -379,10 +379,10 @@ def run_tasks(tasks: Sequence[Task], *, workers: int = 1, progress: bool = True,
             never more than there are episodes to simulate; with ``backend="ray"`` and no
             ``ray_address``, the CPUs of the local Ray instance.
         progress: show a progress bar (episodes/s and ETA).
-        backend: ``local`` (processes on this machine) or ``ray`` (:mod:`record.ray_backend`);
+        backend: ``local`` (processes on this machine) or ``ray`` (:mod:`record.runner.ray_backend`);
             the logs are the same either way.
         ray_address: the Ray cluster to use (default: start a local instance).
-        sim: ``auto`` (:mod:`record.batchsim` where it reproduces the environment, highway-env
+        sim: ``auto`` (:mod:`record.sim.batchsim` where it reproduces the environment, highway-env
             otherwise), ``batch`` or ``highway-env``; the logs are byte-identical either way.
             The Ray backend runs highway-env.
 
@@ -397,7 +397,7 @@ def run_tasks(tasks: Sequence[Task], *, workers: int = 1, progress: bool = True,
         raise FieldError("sim", "batch is not available with {backend} ray (Ray runs highway-env)",
                          refs=("backend",))
     if backend == "ray":
-        from record.ray_backend import import_ray
+        from record.runner.ray_backend import import_ray
 
         import_ray()
     limit = MAX_WORKERS if backend == "local" else 1 << 20
@@ -416,7 +416,7 @@ def run_tasks(tasks: Sequence[Task], *, workers: int = 1, progress: bool = True,
     bar = tqdm(total=len(jobs), unit="episode", desc="record", disable=not progress,
                dynamic_ncols=True)
     if backend == "ray":
-        from record.ray_backend import ray_episode_results
+        from record.runner.ray_backend import ray_episode_results
 
         results = ray_episode_results(jobs, workers=workers, address=ray_address)
     else:

@@ -14,7 +14,7 @@ FIELD_FLAGS = {"base_seed": "--seed", "filter": "--no-filter"}
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``scps record``."""
-    from record.config import RunConfig
+    from record.runner.config import RunConfig
 
     d = RunConfig()
     add = parser.add_argument
@@ -53,18 +53,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="Ray cluster to run on with --backend ray, e.g. ray://head:10001 or auto "
         "(default: start a local instance)")
     add("--sim", choices=("auto", "batch", "highway-env"), default="auto",
-        help="simulator: the bit-exact batch simulator (record.batchsim) where it supports the "
+        help="simulator: the bit-exact batch simulator (record.sim.batchsim) where it supports the "
         "environment, else highway-env (auto); logs are byte-identical either way")
     add("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``scps record``."""
-    from record import fastsim
-    from record.config import RunConfig, Task, task_path
-    from record.envs import fast_sim_enabled
-    from record.grid import resolve_grid
-    from record.run import MAX_WORKERS, run_tasks, summary_table
+    from record.runner.config import RunConfig, Task, task_path
+    from record.runner.grid import resolve_grid
+    from record.runner.run import MAX_WORKERS, run_tasks, summary_table
+    from record.sim import fastsim
+    from record.sim.envs import fast_sim_enabled
     from scps.errors import ScpsError
 
     base = RunConfig(env=args.env, method=args.method, profile=args.profile, delta=args.delta,

@@ -14,7 +14,7 @@ EPILOG = ("A full training takes long: the shipped model (record/data/models/REA
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``scps train``."""
-    from record.train import FULL_TRAINING_TIME, TrainConfig
+    from record.agents.train import FULL_TRAINING_TIME, TrainConfig
 
     d = TrainConfig()
     parser.epilog = EPILOG.format(time=FULL_TRAINING_TIME)
@@ -36,7 +36,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--learning-starts", type=int, default=d.learning_starts,
                         help=f"steps before the first update ({d.learning_starts}, the paper's)")
     parser.add_argument("--sim", choices=("auto", "batch", "highway-env"), default="auto",
-                        help="simulator: record.batchsim where it supports the environment, "
+                        help="simulator: record.sim.batchsim where it supports the environment, "
                         "else highway-env (auto); the training is identical either way")
     parser.add_argument("--torch-threads", type=int, default=d.torch_threads,
                         help=f"torch CPU threads ({d.torch_threads})")
@@ -46,9 +46,9 @@ def run(args: argparse.Namespace) -> int:
     """Run ``scps train``."""
     import time
 
-    from record import fastsim
-    from record.envs import fast_sim_enabled
-    from record.train import TrainConfig, train
+    from record.agents.train import TrainConfig, train
+    from record.sim import fastsim
+    from record.sim.envs import fast_sim_enabled
 
     config = TrainConfig(out=args.out, timesteps=args.timesteps, seed=args.seed,
                          n_envs=args.n_envs, env=args.env, checkpoint_every=args.checkpoint_every,

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from record.logread import read_columns, run_config
-from record.scenes import scenes_from_columns
+from record.logs.logread import read_columns, run_config
+from record.sim.scenes import scenes_from_columns
 from scps.costs import evaluate, front_ttc_s
 from scps.errors import ScpsError
 from scps.profiles import Profile, parse_profile

@@ -19,7 +19,7 @@ It separates the two ways a file can end early, which the plain reader reports a
   columns of the wrong size, bytes after the footer). A file that ends with the closing magic
   is complete by definition (a tear only shortens a file), so in it a record that overruns the
   end, or records that never reach the footer, are corruption too. That raises
-  :class:`record.logfile.LogError` naming the file and the byte offset: a corrupt file never
+  :class:`record.logs.logfile.LogError` naming the file and the byte offset: a corrupt file never
   yields a silent partial result.
 
 Missing files, files that are not MCAP, MCAP files without the ``scps.run`` metadata record, and
@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from record import schema, view
-from record.logfile import PARTIAL_SUFFIX, EpisodeRecord, LogError, decode_column
+from record.logs import schema, view
+from record.logs.logfile import PARTIAL_SUFFIX, EpisodeRecord, LogError, decode_column
 from scps.errors import ScpsError
 from scps.outputs import is_temporary
 from scps.pools import thread_pool
@@ -292,7 +292,7 @@ class _Scanner:
             return  # only step messages: counted from the index, never decompressed
         if index and self.metadata is not None and all(
                 self.channels.get(c) in view.TOPICS for c in index):
-            return  # only the road view (record.view), which readers ignore: never decompressed
+            return  # only the road view (record.logs.view), which readers ignore: never decompressed
         if index and self.metadata is not None and not self.want_scenes and all(
                 self.channels.get(c) == schema.SCENE_TOPIC for c in index):
             return  # only scene columns, not wanted: never decompressed
@@ -511,7 +511,7 @@ def read_log(path: str | Path, *, check_data_crc: bool = True, scenes: bool = Tr
     """Read one SCPS log: metadata, finished episodes, what was left out.
 
     Args:
-        path: an ``.mcap`` (or ``.mcap.partial``) file written by ``record.logfile.LogWriter``.
+        path: an ``.mcap`` (or ``.mcap.partial``) file written by ``record.logs.logfile.LogWriter``.
         check_data_crc: verify the data-section CRC of a complete file (it covers every byte,
             the step chunks that are otherwise skipped and the metadata record included).
             Chunk CRCs of every chunk that is read are always verified. The data section is
@@ -659,7 +659,7 @@ def read_columns(path: str | Path) -> tuple[RawLog, dict[str, np.ndarray]]:
 
     Returns:
         The :class:`RawLog` and a dict of arrays with the layout of
-        :class:`record.logfile.EpisodeRecord` columns (scene fields ragged, with
+        :class:`record.logs.logfile.EpisodeRecord` columns (scene fields ragged, with
         ``scene_count``).
 
     Raises:

@@ -19,7 +19,7 @@ and lane 0 lies on the left. The viewers' cameras fit what they are shown, so a 
 to the 120 m around the ego opens on that stretch (in the road's world frame, Rerun's 3D view
 opened over a kilometre of road with the vehicles lost in it). Each point is ``x, y, z``
 float32 and ``red, green, blue, alpha`` uint8 (16 bytes); the colours are the replay's
-(:mod:`record.palette`), which stand out on both a dark and a white background.
+(:mod:`record.logs.palette`), which stand out on both a dark and a white background.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
-from record import palette
+from record.logs import palette
 
 ROAD_TOPIC = "/scps/view/road"
 VEHICLES_TOPIC = "/scps/view/vehicles"

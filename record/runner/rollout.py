@@ -13,17 +13,17 @@ from typing import Any
 
 import numpy as np
 
-from record.config import RunConfig, Task, episode_seed
-from record.logfile import EpisodeRecord
-from record.scenes import (
+from record.logs.logfile import EpisodeRecord
+from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS
+from record.runner.config import RunConfig, Task, episode_seed
+from record.runner.supervised import SupervisedPolicy
+from record.sim.scenes import (
     batch_scene_columns,
     check_scene_env,
     ego_lanes,
     live_scene_columns,
     scenes_from_columns,
 )
-from record.schema import ACTION_FIELDS, SCALAR_FIELDS
-from record.supervised import SupervisedPolicy
 from scps.costs import custom_term_names
 from scps.errors import ScpsError
 from scps.profiles import Profile, load_profile
@@ -97,7 +97,7 @@ def state_fields(env: Any, obs: np.ndarray, scene: dict[str, np.ndarray],
     Args:
         env: the live environment, still in that state.
         obs: the observation the agent saw.
-        scene: the state's ragged scene columns (:func:`record.scenes.live_scene_columns`).
+        scene: the state's ragged scene columns (:func:`record.sim.scenes.live_scene_columns`).
         decision: the supervisor's decision in it.
     """
     fields = decision_fields(decision)
@@ -143,12 +143,12 @@ def policy_dt_s(env: Any) -> float:
 class EpisodeSteps:
     """The log fields of one episode, step by step: the decision, then the environment's outcome.
 
-    Both simulators (highway-env and :mod:`record.batchsim`) feed an episode through this one
+    Both simulators (highway-env and :mod:`record.sim.batchsim`) feed an episode through this one
     object, so their logs are built by the same code.
 
     Args:
-        agent: a :class:`record.policy.QPolicy` or any agent :class:`record.supervised.SupervisedPolicy`
-            accepts.
+        agent: a :class:`record.agents.policy.QPolicy` or any agent
+            :class:`record.runner.supervised.SupervisedPolicy` accepts.
         supervisor: the task configuration's supervisor.
         task: the task (configuration and experiment).
         episode: the episode index within the experiment.
@@ -196,7 +196,7 @@ def simulate_episode(env: Any, agent: Any, supervisor: Supervisor, task: Task,
 
     Args:
         env: a highway-env environment built from the task's env config.
-        agent: a :class:`record.policy.QPolicy` or :class:`record.policy.FunctionAgent`.
+        agent: a :class:`record.agents.policy.QPolicy` or :class:`record.agents.policy.FunctionAgent`.
         supervisor: the task configuration's supervisor.
         task: the task (configuration and experiment).
         episode: the episode index within the experiment.
@@ -214,7 +214,7 @@ def simulate_episode(env: Any, agent: Any, supervisor: Supervisor, task: Task,
 
 def simulate_batch(sim: Any, jobs: Sequence[tuple[Task, int]], policy_for: Callable[[Task], Any],
                    supervisor_for_task: Callable[[Task], Supervisor]) -> Iterator[EpisodeRecord]:
-    """Run episodes B at a time in a :class:`record.batchsim.BatchHighway`; records in job order.
+    """Run episodes B at a time in a :class:`record.sim.batchsim.BatchHighway`; records in job order.
 
     Every row runs one episode at a time exactly as :func:`simulate_episode` would (the same
     seed, decisions and fields); a row whose episode ends is reset with the next job's seed.

@@ -22,7 +22,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-from record.config import RunConfig
+from record.runner.config import RunConfig
 from scps.errors import ScpsError, read_user_file
 
 PAPER_SWEEP_DELTAS = (0.01, 0.0316, 0.1, 0.3162, 1.0, 3.162, 10.0)

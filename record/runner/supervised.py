@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from record.policy import FunctionAgent, QPolicy, load_agent
-from record.scenes import scene_from_env
+from record.agents.policy import FunctionAgent, QPolicy, load_agent
+from record.sim.scenes import scene_from_env
 from scps.scene import SceneBatch
 from scps.supervisor import Decision, Supervisor
 
@@ -22,8 +22,8 @@ def as_agent(agent: Any, *, output: str = "q_values") -> QPolicy | FunctionAgent
     """An agent from a loaded agent, an SB3 zip path, or a callable ``obs -> q_values | probs``.
 
     Args:
-        agent: a :class:`record.policy.QPolicy` / :class:`record.policy.FunctionAgent`, the
-            path of an SB3 zip (:func:`record.policy.load_agent`), or a callable.
+        agent: a :class:`record.agents.policy.QPolicy` / :class:`record.agents.policy.FunctionAgent`, the
+            path of an SB3 zip (:func:`record.agents.policy.load_agent`), or a callable.
         output: what a callable returns, ``q_values`` or ``probs`` (ignored otherwise).
 
     Raises:
@@ -76,7 +76,7 @@ class SupervisedPolicy:
     def act(self, obs: np.ndarray, env: Any) -> tuple[int, Decision]:
         """The supervised action in ``env``'s current state (scene read off the live env).
 
-        If ``env``'s wrapper chain holds a :class:`record.wrappers.LogRecorder`, the decision is
+        If ``env``'s wrapper chain holds a :class:`record.runner.wrappers.LogRecorder`, the decision is
         handed to it, so the next ``env.step(action)`` logs it.
         """
         decision = self.decide(obs, scene_from_env(env))

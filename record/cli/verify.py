@@ -19,8 +19,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``scps verify``; exit 1 if any log differs or has no finished episode."""
-    from record.logread import find_logs
-    from record.verify import verify_log
+    from record.logs.logread import find_logs
+    from record.logs.verify import verify_log
     from scps.profiles import load_profile
 
     profile = load_profile(args.profile) if args.profile else None

@@ -1,4 +1,4 @@
-"""Writing SCPS MCAP logs (:class:`LogWriter`); :mod:`record.logread` reads them.
+"""Writing SCPS MCAP logs (:class:`LogWriter`); :mod:`record.logs.logread` reads them.
 
 One file holds one (configuration, experiment): the ``scps.run`` metadata record, then per
 finished episode its ``/scps/step`` messages (one per policy step), its ``/scps/episode_scene``
@@ -9,7 +9,7 @@ reports the torn tail as incomplete.
 The episode and scene messages repeat the episode's steps as typed columns (``Column`` records
 holding little-endian arrays, :func:`encode_column`): the reader loads a whole log from those
 alone, which is what makes analysis fast. Which fields there are, and how each is laid out as a
-column, is the field table of :mod:`record.schema`.
+column, is the field table of :mod:`record.logs.schema`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from record import schema, view
+from record.logs import schema, view
 from scps import signals
 from scps.errors import ScpsError
 from scps.outputs import claim_exclusive
@@ -61,11 +61,11 @@ class EpisodeRecord:
     """Everything logged for one finished episode, as arrays over its T steps.
 
     Attributes:
-        columns: step columns: every column of ``record.schema.COLUMNS``, laid out as its
-            field's :class:`record.schema.Kind` says (scalars (T,), per-action (T, K),
+        columns: step columns: every column of ``record.logs.schema.COLUMNS``, laid out as its
+            field's :class:`record.logs.schema.Kind` says (scalars (T,), per-action (T, K),
             ``observation`` (T, *obs_shape), ragged per-vehicle scene columns
             (sum(scene_count),)). Their order is the order they are written in.
-        summary: the Episode message's summary fields (``record.schema.SUMMARY_FIELDS``).
+        summary: the Episode message's summary fields (``record.logs.schema.SUMMARY_FIELDS``).
     """
 
     columns: dict[str, np.ndarray]
@@ -157,7 +157,7 @@ class LogWriter:
                 data=schema.file_descriptor_set(message))
             self._channels[topic] = self._writer.register_channel(
                 topic=topic, message_encoding="protobuf", schema_id=schema_id)
-        if self._view:  # the road view (record.view), registered after the SCPS channels
+        if self._view:  # the road view (record.logs.view), registered after the SCPS channels
             view_schema = self._writer.register_schema(
                 name=view.SCHEMA_NAME, encoding="protobuf", data=view.file_descriptor_set())
             for topic in view.TOPICS:
@@ -171,7 +171,7 @@ class LogWriter:
     def write_episode(self, record: EpisodeRecord) -> None:
         """Append one finished episode and flush it to disk, as four chunks.
 
-        First the step messages, then the road view (:mod:`record.view`, unless disabled), then
+        First the step messages, then the road view (:mod:`record.logs.view`, unless disabled), then
         a ``SceneColumns`` message (the ragged per-vehicle scene columns), then the ``Episode``
         message (summary and every other step column), which marks the episode complete. Fast
         readers skip the step and view chunks without decompressing them, and the scene chunks

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from record.hashing import sha256_file
+from record.logs.hashing import sha256_file
 from scps.errors import FieldError, ScpsError
 
 #: No member of a model zip (nor of the torch archive inside ``policy.pth``) is read beyond this
@@ -281,7 +281,7 @@ def load_function(spec: str, output: str = "q_values") -> FunctionAgent:
     """Import ``package.module:function`` (this runs the user's module) as an agent.
 
     Raises:
-        FieldError: naming the :class:`~record.config.RunConfig` field that holds the value
+        FieldError: naming the :class:`~record.runner.config.RunConfig` field that holds the value
             (``policy``: a malformed spec, a module that does not import, a missing or
             non-callable attribute; ``policy_output``: an unknown output).
     """

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from record.envs import fast_sim_installed, resolve_env
+from record.sim.envs import fast_sim_installed, resolve_env
 from scps.errors import FieldError, ScpsError
 from scps.outputs import atomic_output, claim_exclusive, write_text
 
@@ -110,10 +110,10 @@ class TrainConfig:
 def _training_env(env_config: dict[str, Any], fast_sim: bool) -> Any:
     """One highway-env training environment; ``fast_sim``: the caller's fastsim state, which
     environment subprocesses (``--n-envs`` > 1) copy (in the caller's process it is already so)."""
-    from record.envs import make_env
+    from record.sim.envs import make_env
 
     if fast_sim:
-        from record import fastsim
+        from record.sim import fastsim
 
         fastsim.install()
     return make_env(env_config)
@@ -125,9 +125,9 @@ def _make_vec_env(config: TrainConfig, sim: str = "auto") -> Any:
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    from record.batchsim import BatchHighwayEnv
-    from record.envs import ENV_ID
-    from record.run import uses_batch
+    from record.runner.run import uses_batch
+    from record.sim.batchsim import BatchHighwayEnv
+    from record.sim.envs import ENV_ID
 
     _, env_config = resolve_env(config.env)
     vec_cls = SubprocVecEnv if config.n_envs > 1 else DummyVecEnv
@@ -255,7 +255,7 @@ def train(config: TrainConfig, *, sim: str = "auto") -> Path:
     ``sim`` chooses the simulator as ``scps record --sim`` does (the same training either way).
 
     highway-env runs as the caller has it: ``scps train`` wraps this in
-    ``record.fastsim.patched()``; library callers may too (the batch simulator needs no patch).
+    ``record.sim.fastsim.patched()``; library callers may too (the batch simulator needs no patch).
 
     Raises:
         FieldError: a bad field; an ``out`` holding a model or a checkpoint without ``resume``

@@ -30,12 +30,12 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from record.config import AUTHORS_BASE_SEED, RunConfig
-from record.logfile import LogWriter
-from record.rollout import add_outcome, check_custom_names, episode_record, policy_dt_s, state_fields
-from record.run import metadata_record
-from record.scenes import env_name, live_scene_columns, scene_from_env
-from record.supervised import SupervisedPolicy
+from record.logs.logfile import LogWriter
+from record.runner.config import AUTHORS_BASE_SEED, RunConfig
+from record.runner.rollout import add_outcome, check_custom_names, episode_record, policy_dt_s, state_fields
+from record.runner.run import metadata_record
+from record.runner.supervised import SupervisedPolicy
+from record.sim.scenes import env_name, live_scene_columns, scene_from_env
 from scps.costs import custom_term_names
 from scps.errors import ScpsError
 from scps.supervisor import Assessment, Decision, Supervisor
@@ -122,7 +122,7 @@ class LogRecorder(gym.Wrapper[Any, Any, Any, Any]):
     def __init__(self, env: gym.Env[Any, Any], path: str | os.PathLike[str], *,
                  policy: SupervisedPolicy, episodes: int, base_seed: int = AUTHORS_BASE_SEED,
                  experiment: int = 0, sample: bool | None = None) -> None:
-        from record.policy import check_agent_env
+        from record.agents.policy import check_agent_env
 
         if not isinstance(policy, SupervisedPolicy):
             raise ScpsError(f"policy must be a SupervisedPolicy, got {type(policy).__name__}")

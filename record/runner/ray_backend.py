@@ -2,7 +2,7 @@
 
 The driver keeps everything that touches the output files (claims, ``.partial`` naming, episode
 order, finalising), exactly as the local backend does; Ray only replaces the pool of processes
-that turns ``(task, episode)`` jobs into :class:`record.logfile.EpisodeRecord` objects. So a log
+that turns ``(task, episode)`` jobs into :class:`record.logs.logfile.EpisodeRecord` objects. So a log
 written through Ray holds the same message payloads as one written locally, and a driver killed
 mid-grid resumes like the local backend.
 
@@ -32,9 +32,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from record.config import RunConfig, Task
-from record.envs import NAMED_ENVS
-from record.logfile import EpisodeRecord
+from record.logs.logfile import EpisodeRecord
+from record.runner.config import RunConfig, Task
+from record.sim.envs import NAMED_ENVS
 from scps.errors import ScpsError
 from scps.profiles import shipped_profiles
 
@@ -123,9 +123,9 @@ def localise(config: RunConfig, files: dict[str, bytes]) -> RunConfig:
 
 def simulate_chunk(chunk: Chunk, files: dict[str, bytes],
                    fast_sim: bool = False) -> tuple[list[EpisodeRecord], dict[str, str]]:
-    """Simulate one chunk on this worker (highway-env patched by ``record.fastsim`` as the
+    """Simulate one chunk on this worker (highway-env patched by ``record.sim.fastsim`` as the
     driver has it: ``fast_sim``); also return the worker's package versions."""
-    from record.run import _init_worker, package_versions, simulate
+    from record.runner.run import _init_worker, package_versions, simulate
 
     _init_worker(fast_sim)
     task = Task(localise(chunk.task.config, files), chunk.task.experiment, chunk.task.path)
@@ -227,8 +227,8 @@ def ray_episode_results(jobs: Sequence[Job], *, workers: int,
 
 
 def _results(ray: Any, jobs: Sequence[Job], workers: int, started: bool) -> Iterator[EpisodeRecord]:
-    from record.envs import fast_sim_installed
-    from record.run import package_versions
+    from record.runner.run import package_versions
+    from record.sim.envs import fast_sim_installed
 
     fast_sim = fast_sim_installed()
     in_flight: deque[tuple[Chunk, Any]] = deque()

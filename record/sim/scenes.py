@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from record import schema
+from record.logs import schema
 from scps.costs import ACTION_NAMES
 from scps.errors import ScpsError
 from scps.scene import SceneBatch
@@ -36,7 +36,7 @@ def scenes_from_columns(columns: Mapping[str, np.ndarray]) -> SceneBatch:
     """Padded scenes from ragged log columns.
 
     Args:
-        columns: the scene columns of N steps (``record.schema.SCENE_COLUMNS``):
+        columns: the scene columns of N steps (``record.logs.schema.SCENE_COLUMNS``):
             ``scene_count`` (N,), the ragged per-vehicle ``scene_<f>`` (sum(scene_count),), the
             per-step ones (N,) and ``scene_target_speeds_mps`` (N, S).
 
@@ -165,7 +165,7 @@ def live_scene_columns(env: Any) -> dict[str, np.ndarray]:
 
 
 def batch_scene_columns(sim: Any, row: int) -> dict[str, np.ndarray]:
-    """:func:`live_scene_columns` of row ``row`` of a :class:`record.batchsim.BatchHighway`.
+    """:func:`live_scene_columns` of row ``row`` of a :class:`record.sim.batchsim.BatchHighway`.
 
     The same arrays (values, dtypes, vehicle order) as highway-env's scene in the same state:
     vehicles in slot order (ego first), ``vx`` = speed * cos(heading) as ``Vehicle.velocity``.

@@ -751,4 +751,4 @@ class BatchHighwayEnv(gym.Env):
     def render(self) -> None:
         """Not supported (use highway-env for rendering)."""
         raise UnsupportedConfigError("BatchHighwayEnv does not render; render a highway-env "
-                                     "environment (record.envs.make_env)")
+                                     "environment (record.sim.envs.make_env)")

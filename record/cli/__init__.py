@@ -1,0 +1,1 @@
+"""The ``scps record``, ``scps train`` and ``scps verify`` subcommands."""

@@ -1,0 +1,1 @@
+"""The SCPS log format: schema, writer, readers, the road view, palette, verification, digests."""
