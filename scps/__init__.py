@@ -2,17 +2,19 @@
 
 The core is numpy/scipy only: :func:`shape` (Algorithm 1 and every baseline), traffic scenes
 (:class:`SceneBatch`), constraints and norms (:func:`evaluate`), behaviour profiles
-(:func:`load_profile`), your own cost terms (:class:`CustomTerm`, :mod:`scps.terms`); and the
+(:func:`load_profile`), your own cost terms (:class:`CustomTerm`, :mod:`scps.terms`), with memory
+(:class:`StatefulTerm`, :class:`EpisodeState`, :mod:`scps.history`); and the
 whole supervised decision in one object (:class:`Supervisor`).
 """
 
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, NORM_NAMES, CostBreakdown, evaluate
 from scps.errors import ScpsError
+from scps.history import EpisodeState, evaluate_history
 from scps.profiles import Profile, ProfileError, load_profile, parse_profile, shipped_profiles
 from scps.scene import SceneBatch, make_scene, stack_scenes
 from scps.shaping import METHODS, Branch, ShapeResult, shape
 from scps.supervisor import Assessment, Decision, Supervisor, softmax
-from scps.terms import CostTermError, CustomTerm
+from scps.terms import CostTermError, CustomTerm, StatefulTerm
 
 __version__ = "0.1.0"
 
@@ -27,13 +29,16 @@ __all__ = [
     "CostTermError",
     "CustomTerm",
     "Decision",
+    "EpisodeState",
     "Profile",
     "ProfileError",
     "SceneBatch",
     "ScpsError",
     "ShapeResult",
+    "StatefulTerm",
     "Supervisor",
     "evaluate",
+    "evaluate_history",
     "load_profile",
     "make_scene",
     "parse_profile",

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -59,6 +59,7 @@ from scps.terms import (
 )
 
 if TYPE_CHECKING:
+    from scps.history import EpisodeState
     from scps.profiles import Profile
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
@@ -369,6 +370,16 @@ class ActionContext:
     lanes_count: IntArray
     ttc_front_s: FloatArray
 
+    def take(self, rows: IntArray) -> ActionContext:
+        """The context of the scenes ``rows`` (an index array), as if computed on them alone
+        (every field is per scene: selecting rows commutes with computing it)."""
+        def pick(value: Any) -> Any:
+            if isinstance(value, SideMetrics):
+                return SideMetrics(*(pick(getattr(value, f.name)) for f in fields(value)))
+            return value[rows] if isinstance(value, np.ndarray) else value
+
+        return ActionContext(**{f.name: pick(getattr(self, f.name)) for f in fields(self)})
+
 
 def _side_metrics(distance_m: FloatArray, gap: FloatArray, other_vx_mps: FloatArray,
                   ego_vx_mps: Mapping[str, FloatArray], length_m: FloatArray,
@@ -652,6 +663,8 @@ class CostBreakdown:
         changes_lane: (N, 5) bool, the action changes lane.
         ttc_front_s: (N,) TTC to the front neighbour in the ego's current lane, ego at its
             current speed (:func:`front_ttc_s`).
+        context: the :class:`ActionContext` the terms were evaluated on (stateful terms'
+            ``update`` reuses it).
     """
 
     constraints: dict[str, FloatArray]
@@ -662,6 +675,7 @@ class CostBreakdown:
     next_lane: IntArray
     changes_lane: BoolArray
     ttc_front_s: FloatArray
+    context: ActionContext | None = None
 
 
 def active_constraint_names(profile: Profile) -> tuple[str, ...]:
@@ -669,38 +683,54 @@ def active_constraint_names(profile: Profile) -> tuple[str, ...]:
     return tuple(term.name for term in profile_terms(profile) if term.kind == "constraint")
 
 
-def evaluate_terms(scenes: SceneBatch, profile: Profile,
-                   terms: tuple[CostTerm, ...]) -> CostBreakdown:
+def evaluate_terms(scenes: SceneBatch, profile: Profile, terms: tuple[CostTerm, ...],
+                   state: EpisodeState | None = None) -> CostBreakdown:
     """Evaluate ``terms`` (from :func:`profile_terms`) for every scene and action.
 
     Args:
         scenes: N scenes.
         profile: the profile the terms come from (its options shape the context).
         terms: the terms, constraints and norms in summation order.
+        state: the N rows' episode state (:class:`scps.history.EpisodeState`); needed when a
+            term is stateful.
 
     Returns:
         The :class:`CostBreakdown`, (N, 5) arrays.
 
     Raises:
-        CostTermError: a term raised or returned a bad value.
+        CostTermError: a term raised or returned a bad value, or a stateful term has no state.
     """
     ctx = action_context(scenes, profile)
-    shape = (len(scenes), NUM_ACTIONS)
-    values: dict[str, dict[str, FloatArray]] = {"constraint": {}, "norm": {}}
+    values = {}
+    for term in terms:
+        if term.stateful is not None and state is not None:
+            values[term.name] = term.cost(state.terms[term.name], scenes, ctx, state.dt_s)
+        else:
+            values[term.name] = term(scenes, ctx)
+    return sum_terms(ctx, terms, values)
+
+
+def sum_terms(ctx: ActionContext, terms: tuple[CostTerm, ...],
+              values: Mapping[str, FloatArray]) -> CostBreakdown:
+    """The :class:`CostBreakdown` of the terms' (N, 5) ``values`` (by name) on ``ctx``: the
+    weighted sums in ``terms`` order (the one summation every evaluation uses)."""
+    shape = ctx.next_speed_mps.shape
+    by_kind: dict[str, dict[str, FloatArray]] = {"constraint": {}, "norm": {}}
     totals = {"constraint": np.zeros(shape), "norm": np.zeros(shape)}
     for term in terms:
-        value = term(scenes, ctx)
-        values[term.kind][term.name] = value
+        value = values[term.name]
+        by_kind[term.kind][term.name] = value
         totals[term.kind] += term.weight * value
     return CostBreakdown(
-        constraints=values["constraint"],
-        norms=values["norm"],
+        constraints=by_kind["constraint"],
+        norms=by_kind["norm"],
         violation=totals["constraint"],
         cost=totals["norm"],
         next_speed_mps=ctx.next_speed_mps,
         next_lane=ctx.next_lane,
         changes_lane=ctx.changes_lane,
         ttc_front_s=ctx.ttc_front_s,
+        context=ctx,
     )
 
 

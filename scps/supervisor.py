@@ -10,6 +10,20 @@ one the recorder would log for the same state.
 
 Every state's decision depends on that state alone: a row of :meth:`decide_batch` is
 bit-identical to :meth:`decide` of the same state (costs and shaping are per-state exact).
+
+**Norms with memory.** A profile with stateful terms (:class:`scps.terms.StatefulTerm`) needs
+each episode's :class:`scps.history.EpisodeState`, handed in explicitly and returned (the
+supervisor itself keeps no per-episode state, so one supervisor serves any number of episodes
+and rows)::
+
+    state = supervisor.initial_state(dt_s=1.0)          # at the episode's start
+    decision = supervisor.decide(scene, q_values=q, state=state)
+    state = decision.next_state                         # after executing decision.action
+
+``decide_batch`` takes a state of B rows (``initial_state(B, dt_s=...)``) and returns B rows;
+:meth:`Supervisor.advance` gives the next state for an action other than the decision's.
+:class:`record.SupervisedPolicy` and :class:`record.SupervisedEnv` are the stateful wrappers
+that keep it for you.
 """
 
 from __future__ import annotations
@@ -23,6 +37,7 @@ import numpy as np
 import numpy.typing as npt
 
 from scps.costs import ACTION_NAMES, CostBreakdown, evaluate_terms, profile_terms
+from scps.history import EpisodeState, advance, check_state, initial_state, stateful_terms
 from scps.profiles import Profile, load_profile
 from scps.scene import SceneBatch
 from scps.shaping import METHODS, Branch, shape
@@ -76,6 +91,9 @@ class Decision(Assessment):
         kl: KL(probs || filtered) in nats.
         branch: which step of the shaping produced ``probs`` (:class:`scps.shaping.Branch`).
         ttc_front_s: as :class:`Assessment`'s; (B,) for a batch.
+        state: the episode state the decision was taken in (None without one).
+        next_state: the episode state after executing ``action``: hand it to the next decision
+            (None without a state).
     """
 
     action: Any
@@ -87,6 +105,8 @@ class Decision(Assessment):
     kl: Any
     branch: Any
     ttc_front_s: Any
+    state: EpisodeState | None = None
+    next_state: EpisodeState | None = None
 
     def __len__(self) -> int:
         """B for a batch; a single decision has no length."""
@@ -105,7 +125,9 @@ class Decision(Assessment):
             kl=float(self.kl[i]), branch=Branch(int(self.branch[i])),
             permissible=self.permissible[i], violation=self.violation[i], cost=self.cost[i],
             constraints={k: v[i] for k, v in self.constraints.items()},
-            norms={k: v[i] for k, v in self.norms.items()}, ttc_front_s=float(self.ttc_front_s[i]))
+            norms={k: v[i] for k, v in self.norms.items()}, ttc_front_s=float(self.ttc_front_s[i]),
+            state=None if self.state is None else self.state.take(i),
+            next_state=None if self.next_state is None else self.next_state.take(i))
 
 
 def _positive(name: str, value: object) -> float:
@@ -158,11 +180,48 @@ class Supervisor:
         # (profile, its terms ready to call): loaded on first use, again if profile is replaced
         self._terms: tuple[Profile, tuple[CostTerm, ...]] | None = None
 
-    def _costs(self, scenes: SceneBatch) -> CostBreakdown:
-        """The profile's costs of ``scenes`` (:func:`scps.costs.evaluate`, the terms loaded once)."""
+    def terms(self) -> tuple[CostTerm, ...]:
+        """The profile's terms, ready to call (loaded once, again if ``profile`` is replaced)."""
         if self._terms is None or self._terms[0] is not self.profile:
             self._terms = (self.profile, profile_terms(self.profile))
-        return evaluate_terms(scenes, self.profile, self._terms[1])
+        return self._terms[1]
+
+    @property
+    def stateful_names(self) -> tuple[str, ...]:
+        """Names of the profile's stateful terms (empty: decisions need no episode state)."""
+        return tuple(term.name for term in stateful_terms(self.terms()))
+
+    def initial_state(self, rows: int = 1, *, dt_s: float) -> EpisodeState:
+        """The episode state of ``rows`` episodes at their start.
+
+        Args:
+            rows: the number of episodes (1 for :meth:`decide`, B for :meth:`decide_batch`).
+            dt_s: the policy period [s] (``1 / policy_frequency`` of the environment).
+        """
+        return initial_state(self.terms(), rows, dt_s)
+
+    def advance(self, state: EpisodeState, scenes: SceneBatch,
+                action: npt.ArrayLike) -> EpisodeState:
+        """The state after executing ``action`` ((B,) or an int) in ``scenes`` from ``state``
+        (``Decision.next_state`` already is this for the decision's own action)."""
+        check_state(state, self.terms(), len(scenes), "Supervisor.advance")
+        return advance(self.terms(), state, scenes, self._costs(scenes, state), action)
+
+    def _costs(self, scenes: SceneBatch, state: EpisodeState | None = None) -> CostBreakdown:
+        """The profile's costs of ``scenes`` (:func:`scps.costs.evaluate`, the terms loaded once)."""
+        return evaluate_terms(scenes, self.profile, self.terms(), state)
+
+    def _state(self, state: EpisodeState | None, rows: int, where: str) -> EpisodeState | None:
+        """``state`` checked against the profile, or None; a stateful profile needs one."""
+        if state is None:
+            names = self.stateful_names
+            if names:
+                raise ValueError(f"Supervisor.{where}: profile {self.profile.name!r} has "
+                                 f"stateful terms ({', '.join(names)}): pass state="
+                                 "supervisor.initial_state(dt_s=...) at the episode's start "
+                                 "and decision.next_state after each step")
+            return None
+        return check_state(state, self.terms(), rows, f"Supervisor.{where}")
 
     def __deepcopy__(self, memo: dict[int, Any]) -> Supervisor:
         """A new supervisor with the same settings, sharing the (immutable) profile."""
@@ -174,14 +233,15 @@ class Supervisor:
                 f"delta={self.delta!r}, beta={self.beta!r}, filter={self.filter!r}, "
                 f"temperature={self.temperature!r})")
 
-    def assess(self, scene: SceneBatch) -> Assessment:
+    def assess(self, scene: SceneBatch, *, state: EpisodeState | None = None) -> Assessment:
         """The permissible set, costs and front TTC of one state (no base policy needed).
 
         Args:
             scene: a one-state :class:`SceneBatch`.
+            state: its episode state (one row); needed when the profile has stateful terms.
         """
         _check_call(scene, None, one_state=True)
-        costs = self._costs(scene)
+        costs = self._costs(scene, self._state(state, 1, "assess"))
         # the filter's permissible set does not depend on the base distribution
         out = shape(np.full(NUM_ACTIONS, 1.0 / NUM_ACTIONS), cost=costs.cost[0],
                     violation=costs.violation[0], method="filter", filter=self.filter)
@@ -192,8 +252,8 @@ class Supervisor:
                           ttc_front_s=float(costs.ttc_front_s[0]))
 
     def decide(self, scene: SceneBatch, *, q_values: npt.ArrayLike | None = None,
-               probs: npt.ArrayLike | None = None,
-               rng: np.random.Generator | None = None) -> Decision:
+               probs: npt.ArrayLike | None = None, rng: np.random.Generator | None = None,
+               state: EpisodeState | None = None) -> Decision:
         """The supervised decision in one state.
 
         Args:
@@ -202,6 +262,8 @@ class Supervisor:
             probs: (K,) the agent's action probabilities (rows sum to 1 within 1e-6).
             rng: draw the action from the final distribution with this generator; None takes
                 its arg-max.
+            state: the episode's state (one row, :meth:`initial_state` at its start, then the
+                previous ``decision.next_state``); needed when the profile has stateful terms.
 
         Returns:
             The :class:`Decision` (per-action arrays of shape (K,)).
@@ -209,11 +271,11 @@ class Supervisor:
         _check_call(scene, rng, one_state=True)
         q = None if q_values is None else _vector("q_values", q_values)[None]
         p = None if probs is None else _vector("probs", probs)[None]
-        return self._decide(scene, q, p, rng)[0]
+        return self._decide(scene, q, p, rng, self._state(state, 1, "decide"))[0]
 
     def decide_batch(self, scenes: SceneBatch, *, q_values: npt.ArrayLike | None = None,
-                     probs: npt.ArrayLike | None = None,
-                     rng: np.random.Generator | None = None) -> Decision:
+                     probs: npt.ArrayLike | None = None, rng: np.random.Generator | None = None,
+                     state: EpisodeState | None = None) -> Decision:
         """The supervised decisions in B states, shaped in one batched call.
 
         Args:
@@ -221,18 +283,22 @@ class Supervisor:
             q_values: (B, K) Q-values; exactly one of ``q_values`` / ``probs``.
             probs: (B, K) action probabilities.
             rng: draw each state's action, in order, with this generator; None takes arg-maxes.
+            state: the B rows' episode states (row i: state i's episode); needed when the
+                profile has stateful terms.
 
         Returns:
             A batched :class:`Decision` ((B,) and (B, K) arrays); ``decision[i]`` is state i's.
         """
         _check_call(scenes, rng, one_state=False)
-        return self._decide(scenes, q_values, probs, rng)
+        return self._decide(scenes, q_values, probs, rng,
+                            self._state(state, len(scenes), "decide_batch"))
 
     def _decide(self, scenes: SceneBatch, q_values: npt.ArrayLike | None,
-                probs: npt.ArrayLike | None, rng: np.random.Generator | None) -> Decision:
-        """:meth:`decide_batch` after :func:`_check_call`."""
+                probs: npt.ArrayLike | None, rng: np.random.Generator | None,
+                state: EpisodeState | None = None) -> Decision:
+        """:meth:`decide_batch` after :func:`_check_call` and the state's check."""
         q, base = self._base(len(scenes), q_values, probs)
-        costs = self._costs(scenes)
+        costs = self._costs(scenes, state)
         out = shape(base, cost=costs.cost, violation=costs.violation, method=self.method,
                     delta=self.delta, beta=self.beta, filter=self.filter)
         final = np.asarray(out.probs)
@@ -245,7 +311,9 @@ class Supervisor:
             beta=np.asarray(out.beta), kl=np.asarray(out.kl), branch=np.asarray(out.branch),
             permissible=np.asarray(out.permissible), violation=costs.violation, cost=costs.cost,
             constraints=dict(costs.constraints), norms=dict(costs.norms),
-            ttc_front_s=costs.ttc_front_s)
+            ttc_front_s=costs.ttc_front_s, state=state,
+            next_state=None if state is None else advance(self.terms(), state, scenes, costs,
+                                                          action))
 
     def _base(self, n_states: int, q_values: npt.ArrayLike | None,
               probs: npt.ArrayLike | None) -> tuple[FloatArray, FloatArray]:

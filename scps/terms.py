@@ -13,6 +13,21 @@ registered here with :func:`register_builtin` and evaluated exactly like user te
 parameters are fields of the :class:`~scps.profiles.Profile` (e.g. ``SpeedNorm`` gets
 ``speed_limit_mps``).
 
+A *stateful* term (a norm with memory, e.g. "no lane change within 2 s of the previous one") is a
+:class:`StatefulTerm`: three vectorised functions over N rows, each row its own episode history::
+
+    initial(n_rows, /, **params) -> state                         # at an episode's start
+    cost(state, scene, context, dt_s, /, **params) -> (N, 5)      # like a stateless term
+    update(state, scene, context, action, dt_s, /, **params) -> state  # after the executed action
+
+A *state* is a dict of named numpy arrays (bool, integer or float, no NaN), each with one row per
+episode (shape (N, ...)); it is explicit, deterministic and serialisable
+(:class:`scps.history.EpisodeState` carries the states of a profile's stateful terms). ``update``
+gets the scene and context the decision was taken in, the (N,) executed actions and the policy
+period ``dt_s`` [s] (the time from this decision to the next; ``cost`` gets it too, to look
+ahead), and returns the state the next decision is taken in; it must not modify its input. Online, the supervisor keeps the state per episode and row; offline,
+:func:`scps.history.evaluate_history` re-runs the logged history in logged order.
+
 User terms (:class:`CustomTerm`) are named in a profile as ``module:function``. Importing them
 runs code: a term is imported only from a profile the user passes (``load_profile(path)``, or a
 ``Profile`` built in Python), never from the profile text stored in a log.
@@ -54,6 +69,41 @@ FUNCTION_PATTERN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)
 
 #: ``function(scene, context, **params) -> (N, 5)`` violations >= 0
 TermFunction = Callable[..., Any]
+#: one stateful term's state: name -> (N, ...) array, row i = episode i
+State = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class StatefulTerm:
+    """A term with memory, named in a profile like a function (``module:NAME``).
+
+    Example::
+
+        lane_change_cooldown = StatefulTerm(initial=_initial, cost=_cost, update=_update)
+
+    Attributes:
+        initial: ``initial(n_rows, /, **params) -> state``: the state of ``n_rows`` episodes at
+            their start.
+        cost: ``cost(state, scene, context, dt_s, /, **params) -> (N, 5)`` violations >= 0 of
+            the N rows' scenes given their states (``dt_s``: the policy period [s]).
+        update: ``update(state, scene, context, action, dt_s, /, **params) -> state``: the state
+            after each row executed ``action[i]`` in ``scene[i]``, ``dt_s`` seconds later.
+    """
+
+    initial: Callable[..., Any]
+    cost: Callable[..., Any]
+    update: Callable[..., Any]
+
+
+def as_stateful(value: Any) -> StatefulTerm | None:
+    """``value`` as a :class:`StatefulTerm` (also any object, e.g. a class, with callable
+    ``initial``, ``cost`` and ``update`` attributes), or None for a plain term function."""
+    if isinstance(value, StatefulTerm):
+        return value
+    parts = [getattr(value, name, None) for name in ("initial", "cost", "update")]
+    if all(callable(part) for part in parts):
+        return StatefulTerm(*parts)
+    return None
 
 
 class CostTermError(ScpsError):
@@ -74,6 +124,8 @@ class CostTerm:
         spec: ``module:function`` of the callable (for messages and logs).
         source: the profile file (or "Profile"), for messages.
         builtin: the term is one of the registered built-ins.
+        stateful: the three functions of a stateful term (``function`` is then its ``cost``);
+            None for a stateless one.
     """
 
     name: str
@@ -84,22 +136,54 @@ class CostTerm:
     spec: str
     source: str = "Profile"
     builtin: bool = False
+    stateful: StatefulTerm | None = None
 
     def label(self) -> str:
         """``<source>: <kind> '<name>' (<spec>)``, the prefix of every message about the term."""
         return f"{self.source}: {self.kind} '{self.name}' ({self.spec})"
 
+    def _run(self, what: str, function: Callable[..., Any], *args: Any) -> Any:
+        """``function(*args, **params)``, any exception reported as a CostTermError."""
+        try:
+            return function(*args, **self.params)
+        except Exception as err:  # noqa: BLE001 - user code: report any failure by term
+            raise CostTermError(f"{self.label()}: {what}raised {type(err).__name__}: {err}"
+                                ) from err
+
     def __call__(self, scene: SceneBatch, context: ActionContext) -> FloatArray:
-        """The checked (N, 5) float64 violations of ``scene``.
+        """The checked (N, 5) float64 violations of ``scene`` (a stateless term).
 
         Raises:
-            CostTermError: the function raised, or returned a bad value.
+            CostTermError: the function raised, or returned a bad value; the term is stateful.
         """
-        try:
-            value = self.function(scene, context, **self.params)
-        except Exception as err:  # noqa: BLE001 - user code: report any failure by term
-            raise CostTermError(f"{self.label()}: raised {type(err).__name__}: {err}") from err
+        if self.stateful is not None:
+            raise CostTermError(f"{self.label()}: a stateful term needs each row's episode "
+                                "state (scps.history: Supervisor.decide(..., state=...) online, "
+                                "evaluate_history offline)")
+        return checked_output(self, self._run("", self.function, scene, context), len(scene))
+
+    def _functions(self) -> StatefulTerm:
+        if self.stateful is None:
+            raise CostTermError(f"{self.label()}: not a stateful term")
+        return self.stateful
+
+    def initial(self, n_rows: int) -> State:
+        """The checked state of ``n_rows`` episodes at their start (a stateful term)."""
+        value = self._run("initial() ", self._functions().initial, n_rows)
+        return checked_state(self, value, n_rows, "initial()")
+
+    def cost(self, state: State, scene: SceneBatch, context: ActionContext,
+             dt_s: float) -> FloatArray:
+        """The checked (N, 5) violations of ``scene`` in ``state`` (a stateful term)."""
+        value = self._run("cost() ", self._functions().cost, state, scene, context, dt_s)
         return checked_output(self, value, len(scene))
+
+    def update(self, state: State, scene: SceneBatch, context: ActionContext,
+               action: np.ndarray, dt_s: float) -> State:
+        """The checked state after the (N,) executed ``action`` (a stateful term)."""
+        value = self._run("update() ", self._functions().update, state, scene, context,
+                          action, dt_s)
+        return checked_state(self, value, len(scene), "update()", like=state)
 
 
 def checked_output(term: CostTerm, value: Any, n_scenes: int) -> FloatArray:
@@ -135,6 +219,44 @@ def checked_output(term: CostTerm, value: Any, n_scenes: int) -> FloatArray:
                             f"{row}, action {action}); violations must be >= 0")
     if not np.isfinite(out).all():
         raise CostTermError(f"{term.label()}: returned inf; violations must be finite")
+    return out
+
+
+def checked_state(term: CostTerm, value: Any, n_rows: int, what: str,
+                  like: Mapping[str, np.ndarray] | None = None) -> State:
+    """``value`` as a state of ``n_rows`` rows (read-only copies), or a :class:`CostTermError`.
+
+    A state is a dict of identifier -> (n_rows, ...) bool, integer or float array without NaN;
+    ``like`` (the state ``update`` was given) fixes its names, trailing shapes and dtype kinds.
+    """
+    where = f"{term.label()}: {what} returned"
+    if not isinstance(value, Mapping):
+        raise CostTermError(f"{where} {type(value).__name__}, expected a dict of name -> numpy "
+                            f"array with {n_rows} rows")
+    if like is not None and sorted(value) != sorted(like):
+        raise CostTermError(f"{where} a state named {sorted(value)}, expected the names "
+                            f"{sorted(like)} of the state it was given")
+    out: State = {}
+    for key, array in value.items():
+        if not isinstance(key, str) or not NAME_PATTERN.match(key):
+            raise CostTermError(f"{where} state name {key!r}; names must be Python identifiers")
+        if not isinstance(array, np.ndarray) or array.dtype.kind not in "biuf":
+            raise CostTermError(f"{where} state {key!r} of type "
+                                f"{getattr(array, 'dtype', type(array).__name__)}, expected a "
+                                "numpy array of bool, integer or float")
+        if array.ndim == 0 or array.shape[0] != n_rows:
+            raise CostTermError(f"{where} state {key!r} of shape {array.shape}, expected "
+                                f"({n_rows}, ...): one row per episode")
+        if like is not None and (array.shape[1:] != like[key].shape[1:]
+                                 or array.dtype.kind != like[key].dtype.kind):
+            raise CostTermError(f"{where} state {key!r} of shape {array.shape} and dtype "
+                                f"{array.dtype}, expected rows like {like[key].shape[1:]} of "
+                                f"dtype {like[key].dtype}")
+        if array.dtype.kind == "f" and np.isnan(array).any():
+            raise CostTermError(f"{where} NaN in state {key!r}; a state must be comparable")
+        copy = np.array(array)
+        copy.flags.writeable = False
+        out[key] = copy
     return out
 
 
@@ -295,9 +417,11 @@ def load_custom(term: CustomTerm, kind: TermKind) -> CostTerm:
             raise CostTermError(f"{spec}: cannot import module {module_name!r}{where}: "
                                 f"{type(err).__name__}: {err}") from None
         function = getattr(module, function_name, None)
-        if not callable(function):
+        if not callable(function) and as_stateful(function) is None:
             raise CostTermError(f"{spec}: module {module_name!r} ({module.__file__}) has no "
                                 f"function {function_name!r}")
         _IMPORTED[key] = function
-    return CostTerm(term.name, kind, _IMPORTED[key], term.weight, term.params, term.function,
-                    term.source)
+    loaded = _IMPORTED[key]
+    stateful = as_stateful(loaded)
+    return CostTerm(term.name, kind, loaded if stateful is None else stateful.cost, term.weight,
+                    term.params, term.function, term.source, stateful=stateful)
