@@ -313,19 +313,21 @@ def executed_costs(columns: dict[str, np.ndarray], rows: np.ndarray, action: np.
     return out
 
 
-def recost_arrays(columns: dict[str, np.ndarray], profile: Profile) -> dict[str, np.ndarray]:
+def recost_arrays(columns: dict[str, np.ndarray], profile: Profile,
+                  dt_s: float | None = None) -> dict[str, np.ndarray]:
     """COST_COLUMNS of the logged executed actions, re-evaluated under ``profile``.
 
     Args:
         columns: log columns with every scene column and ``action``.
         profile: the profile to evaluate the logged scenes under.
+        dt_s: the log's policy period [s]; stateful terms re-run the logged history with it.
 
     Returns:
         name -> (N,) array; a constraint the profile does not enable is NaN.
     """
     from record.sim.scenes import recost
 
-    breakdown = recost(columns, profile)
+    breakdown = recost(columns, profile, dt_s)
     as_columns = {"cost": breakdown.cost, "violation": breakdown.violation,
                   **breakdown.constraints, **breakdown.norms}
     action = columns["action"].astype(np.intp)
@@ -412,7 +414,7 @@ def _load_one(path: Path, plan: RecostPlan, per_action: bool) -> LoadedRun:
     if missing:
         raise LogError(f"{path}: SCPS log lacks step column(s) {', '.join(missing)}")
     steps = step_arrays(columns, per_action=per_action, custom=custom)
-    recosted = {p.name: recost_arrays(columns, p) for p in profiles}
+    recosted = {p.name: recost_arrays(columns, p, info.dt_s) for p in profiles}
     return LoadedRun(info, FileState.of(raw), steps, recosted)
 
 

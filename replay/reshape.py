@@ -6,21 +6,28 @@ the logged costs are used as they are (``scps verify`` checks they recompute ide
 another profile every constraint and norm is recomputed from the logged scenes
 (:func:`record.sim.scenes.recost`). All selected steps are then shaped in one batched
 :func:`scps.shaping.shape` call.
+
+Stateful terms (norms with memory) are re-costed by re-running the logged history: each
+selected episode from its first step, with the logged executed actions. A replay with another
+method, budget or profile therefore keeps the logged history: at each step it computes the
+counterfactual decision in the logged state, whose memory holds what the logged episode did
+before that step (not what the replayed decisions would have done).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from record.logs.logread import run_config
-from record.sim.scenes import recost
-from scps.costs import CONSTRAINT_NAMES, NORM_NAMES
+from record.sim.scenes import history, logged_dt_s, recost
+from scps.costs import CONSTRAINT_NAMES, NORM_NAMES, profile_terms
+from scps.history import SEPARATOR
 from scps.errors import FieldError, ScpsError
 from scps.profiles import Profile, load_profile, parse_profile
 from scps.shaping import METHODS, ShapeResult, shape
@@ -40,6 +47,7 @@ class ReplaySettings:
         filter: apply the permissible-action filter.
         profile: behaviour profile whose constraints and norms give the costs.
         temperature: softmax temperature turning Q-values into the base distribution.
+        dt_s: the log's policy period [s] (stateful terms advance their state by it).
     """
 
     method: str
@@ -48,6 +56,7 @@ class ReplaySettings:
     filter: bool
     profile: Profile
     temperature: float
+    dt_s: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form (the profile by name)."""
@@ -66,6 +75,8 @@ class StepCosts:
         constraints: name -> (N, 5) 0/1 for each active constraint.
         norms: name -> (N, 5) 0/1 for each norm.
         recomputed: True if recomputed from the scenes, False if read from the log.
+        states: ``<term>.<name>`` -> (N, ...) state of the stateful terms each step was
+            costed in (logged, or re-run from the logged history); empty without any.
     """
 
     violation: FloatArray
@@ -73,6 +84,7 @@ class StepCosts:
     constraints: dict[str, FloatArray]
     norms: dict[str, FloatArray]
     recomputed: bool
+    states: dict[str, FloatArray] = field(default_factory=dict)
 
 
 def logged_settings(metadata: Mapping[str, str]) -> ReplaySettings:
@@ -84,9 +96,12 @@ def logged_settings(metadata: Mapping[str, str]) -> ReplaySettings:
     config = run_config(metadata)
     try:
         profile = parse_profile(metadata["profile_toml"], source="log metadata 'profile_toml'")
+        env_config = config.get("env_config", {})
         return ReplaySettings(method=str(config["method"]), delta=float(config["delta"]),
                               beta=float(config["beta"]), filter=bool(config["filter"]),
-                              profile=profile, temperature=float(config["temperature"]))
+                              profile=profile, temperature=float(config["temperature"]),
+                              dt_s=logged_dt_s(env_config if isinstance(env_config, dict)
+                                               else {}))
     except KeyError as err:
         raise ScpsError(f"the log's metadata lacks {err.args[0]!r}") from None
 
@@ -127,6 +142,7 @@ def override_settings(logged: ReplaySettings, *, method: str | None = None,
         profile=logged.profile if profile is None else load_profile(profile),
         temperature=logged.temperature if temperature is None
         else _positive("temperature", temperature),
+        dt_s=logged.dt_s,
     )
 
 
@@ -144,27 +160,40 @@ def logged_costs(columns: Mapping[str, np.ndarray], profile: Profile | None = No
     if profile is not None:
         constraints.update((t.name, columns[t.name]) for t in profile.custom_constraints)
         norms.update((t.name, columns[t.name]) for t in profile.custom_norms)
-    return StepCosts(columns["violation"], columns["cost"], constraints, norms, recomputed=False)
+    names = {t.name for t in profile.custom_norms + profile.custom_constraints} \
+        if profile is not None else set()
+    states = {name: values for name, values in columns.items()
+              if name.partition(SEPARATOR)[0] in names and SEPARATOR in name}
+    return StepCosts(columns["violation"], columns["cost"], constraints, norms, recomputed=False,
+                     states=states)
 
 
-def recomputed_costs(columns: Mapping[str, np.ndarray], profile: Profile) -> StepCosts:
+def recomputed_costs(columns: Mapping[str, np.ndarray], profile: Profile,
+                     dt_s: float | None = None) -> StepCosts:
     """Every constraint and norm recomputed from the logged scenes under ``profile``.
 
     Args:
-        columns: log step columns of N steps (with the ragged ``scene_*`` columns).
+        columns: log step columns of N steps (with the ragged ``scene_*`` columns), whole
+            episodes in logged order.
         profile: the profile to evaluate.
+        dt_s: the log's policy period [s]; stateful terms re-run the logged history with it.
     """
-    breakdown = recost(columns, profile)
+    if any(term.stateful is not None for term in profile_terms(profile)):
+        rerun = history(columns, profile, dt_s)
+        breakdown, states = rerun.costs, rerun.states
+    else:
+        breakdown, states = recost(columns, profile), {}
     return StepCosts(breakdown.violation, breakdown.cost, breakdown.constraints,
-                     breakdown.norms, recomputed=True)
+                     breakdown.norms, recomputed=True, states=states)
 
 
 def step_costs(columns: Mapping[str, np.ndarray], logged: ReplaySettings,
                settings: ReplaySettings) -> StepCosts:
-    """Logged costs if the profile is the log's own, else costs recomputed from the scenes."""
+    """Logged costs if the profile is the log's own, else costs recomputed from the scenes
+    (stateful terms along the logged history)."""
     if settings.profile == logged.profile:
         return logged_costs(columns, logged.profile)
-    return recomputed_costs(columns, settings.profile)
+    return recomputed_costs(columns, settings.profile, logged.dt_s)
 
 
 def base_distribution(columns: Mapping[str, np.ndarray], logged: ReplaySettings,

@@ -1,4 +1,9 @@
-"""Offline equals online: recompute a log's costs and shaping from its own contents."""
+"""Offline equals online: recompute a log's costs and shaping from its own contents.
+
+Stateful terms (norms with memory) are recomputed by re-running the logged history in logged
+order (each episode from its first step, with the logged executed actions); their values and
+their logged state columns (``<term>.<name>``) must match bit for bit.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +14,8 @@ import numpy as np
 import numpy.typing as npt
 
 from record.logs.logread import read_columns, run_config
-from record.sim.scenes import scenes_from_columns
-from scps.costs import evaluate, front_ttc_s
+from record.sim.scenes import history, logged_dt_s, scenes_from_columns
+from scps.costs import evaluate_terms, front_ttc_s, profile_terms
 from scps.errors import ScpsError
 from scps.profiles import Profile, parse_profile
 from scps.shaping import shape
@@ -94,11 +99,24 @@ def verify_log(path: str | Path, profile: Profile | None = None) -> VerifyReport
     meta = run_config(contents.metadata)
     logged = parse_profile(contents.metadata["profile_toml"], source=f"{path} (scps.run)")
     scenes = scenes_from_columns(columns)  # built once: costs and TTC
-    costs = evaluate(scenes, _trusted_profile(logged, profile, path))
+    trusted = _trusted_profile(logged, profile, path)
+    terms = profile_terms(trusted)
+    states: dict[str, np.ndarray] = {}
+    if any(term.stateful is not None for term in terms):
+        env_config = meta.get("env_config", {})
+        rerun = history(columns, trusted, logged_dt_s(env_config if isinstance(env_config, dict)
+                                                      else {}))
+        costs, states = rerun.costs, rerun.states
+    else:
+        costs = evaluate_terms(scenes, trusted, terms)
     where = (columns["episode"], columns["step"])
     report.compare("violation", columns["violation"], costs.violation, _EXACT_TOL, *where)
     report.compare("cost", columns["cost"], costs.cost, _EXACT_TOL, *where)
-    for name, values in {**costs.constraints, **costs.norms}.items():
+    for name, values in {**costs.constraints, **costs.norms, **states}.items():
+        if name not in columns:
+            report.mismatches[name] = report.steps
+            report.first[name] = (int(where[0][0]), int(where[1][0]))
+            continue
         report.compare(name, columns[name], values, _EXACT_TOL, *where)
     report.compare("ttc_front", columns["ttc_front"], front_ttc_s(scenes),
                    _EXACT_TOL, *where)

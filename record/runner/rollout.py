@@ -16,7 +16,7 @@ import numpy as np
 from record.logs.logfile import EpisodeRecord
 from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS
 from record.runner.config import RunConfig, Task, episode_seed
-from record.runner.supervised import SupervisedPolicy
+from record.runner.supervised import SupervisedPolicy, policy_dt_s
 from record.sim.scenes import (
     batch_scene_columns,
     check_scene_env,
@@ -67,6 +67,8 @@ def decision_fields(decision: Decision) -> dict[str, Any]:
         fields["q_values"] = decision.q_values
     for name, values in {**decision.constraints, **decision.norms}.items():
         fields[name] = values
+    if decision.state is not None:  # the stateful terms' state the decision was taken in
+        fields["state"] = {name: values[0] for name, values in decision.state.columns().items()}
     return fields
 
 
@@ -84,6 +86,8 @@ def _stack(steps: list[dict[str, Any]], n_actions: int,
     for name in custom:
         columns[name] = np.array([s[name] for s in steps], dtype=np.float64
                                  ).reshape(len(steps), n_actions)
+    for name in steps[0].get("state", {}):  # stateful terms' state: <term>.<name>, (T, ...)
+        columns[name] = np.array([s["state"][name] for s in steps], dtype=np.float64)
     columns["observation"] = np.stack([s["observation"] for s in steps]).astype(np.float32)
     for name in steps[0]["scene"]:
         columns[name] = np.concatenate([s["scene"][name] for s in steps])
@@ -135,11 +139,6 @@ def episode_record(steps: list[dict[str, Any]], n_actions: int,
     return EpisodeRecord(columns, summary)
 
 
-def policy_dt_s(env: Any) -> float:
-    """Seconds per policy step of a highway-env environment."""
-    return 1.0 / float(env.unwrapped.config["policy_frequency"])
-
-
 class EpisodeSteps:
     """The log fields of one episode, step by step: the decision, then the environment's outcome.
 
@@ -165,10 +164,15 @@ class EpisodeSteps:
             if config.sample else None
         self.steps: list[dict[str, Any]] = []
         self._pending: dict[str, Any] = {}
+        # the episode's state for the profile's stateful terms (None without any)
+        self.state = supervisor.initial_state(dt_s=dt_s) if supervisor.stateful_names else None
+        self._next_state = self.state
 
     def decide(self, obs: np.ndarray, scene: dict[str, np.ndarray], speed: float) -> int:
         """The supervised decision in the current state; returns the action to execute."""
-        decision = self.policy.decide(obs, scenes_from_columns(scene), rng=self.rng)
+        decision = self.policy.decide(obs, scenes_from_columns(scene), rng=self.rng,
+                                      state=self.state)
+        self._next_state = decision.next_state
         fields = decision_fields(decision)
         fields.update(observation=np.asarray(obs, dtype=np.float32), scene=scene,
                       speed=float(speed), ego_lane=int(ego_lanes(scene)[0]))
@@ -182,6 +186,7 @@ class EpisodeSteps:
                            dt_s=self.dt_s, reward=reward, terminated=terminated,
                            truncated=truncated, info={"crashed": crashed})
         self.steps.append(fields)
+        self.state = self._next_state  # the decision's action was executed
         return done
 
     def record(self) -> EpisodeRecord:

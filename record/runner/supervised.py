@@ -2,6 +2,11 @@
 
 ``scps record`` decides through :meth:`SupervisedPolicy.decide` too, so a user's own loop and the
 recorder take the same decision in the same state.
+
+With a profile that has norms with memory (stateful terms), the policy is the stateful wrapper
+around the :class:`scps.Supervisor`'s explicit episode state: it keeps the state of the episode
+it acts in (:attr:`SupervisedPolicy.state`), starts it afresh at each episode's start and
+advances it after every decision.
 """
 
 from __future__ import annotations
@@ -14,8 +19,14 @@ import numpy as np
 
 from record.agents.policy import FunctionAgent, QPolicy, load_agent
 from record.sim.scenes import scene_from_env
+from scps.history import EpisodeState
 from scps.scene import SceneBatch
 from scps.supervisor import Decision, Supervisor
+
+
+def policy_dt_s(env: Any) -> float:
+    """Seconds per policy step of a highway-env environment."""
+    return 1.0 / float(env.unwrapped.config["policy_frequency"])
 
 
 def as_agent(agent: Any, *, output: str = "q_values") -> QPolicy | FunctionAgent:
@@ -53,6 +64,12 @@ class SupervisedPolicy:
         supervisor: the supervisor.
         output: what a callable agent returns (``q_values`` or ``probs``).
         rng: draw actions from the final distribution with this generator (None: arg-max).
+
+    Attributes:
+        state: the episode state of the supervisor's stateful terms (None without any, or
+            before the first episode). :meth:`act` starts it at each episode's start (the env's
+            step counter is 0) and advances it after each decision; a loop that calls
+            :meth:`decide` itself calls :meth:`reset` at each episode's start.
     """
 
     def __init__(self, agent: QPolicy | FunctionAgent | str | os.PathLike[str] |
@@ -63,27 +80,68 @@ class SupervisedPolicy:
         self.agent = as_agent(agent, output=output)
         self.supervisor = supervisor
         self.rng = rng
+        self.state: EpisodeState | None = None
+        # (env, step) of the last act() and the state it decided in: deciding again in the
+        # same step starts from that state, not from the advanced one
+        self._last_act: tuple[tuple[int, int], EpisodeState | None] | None = None
 
-    def decide(self, obs: np.ndarray, scene: SceneBatch,
-               rng: np.random.Generator | None = None) -> Decision:
+    def reset(self, *, dt_s: float) -> None:
+        """Start an episode: its state afresh (``dt_s``: the policy period [s]); a no-op for a
+        profile without stateful terms."""
+        self.state = self.supervisor.initial_state(dt_s=dt_s) \
+            if self.supervisor.stateful_names else None
+        self._last_act = None
+
+    def decide(self, obs: np.ndarray, scene: SceneBatch, rng: np.random.Generator | None = None,
+               *, state: EpisodeState | None = None) -> Decision:
         """The supervised decision for observation ``obs`` in the one-state ``scene``.
 
-        ``rng`` overrides the policy's own generator for this call.
+        ``rng`` overrides the policy's own generator for this call. ``state`` is an explicit
+        episode state for this decision, kept by the caller; without one, the policy's own
+        :attr:`state` is used and advanced to ``decision.next_state``.
+
+        Raises:
+            ValueError: the profile has stateful terms and no episode was started
+                (:meth:`reset`).
         """
         inputs = {self.agent.output: self.agent(obs)}
-        return self.supervisor.decide(scene, rng=self.rng if rng is None else rng, **inputs)
+        own = state is None and bool(self.supervisor.stateful_names)
+        if own and self.state is None:
+            raise ValueError("SupervisedPolicy: the profile has stateful terms "
+                             f"({', '.join(self.supervisor.stateful_names)}); call "
+                             "reset(dt_s=...) at each episode's start (act(obs, env) does it)")
+        decision = self.supervisor.decide(scene, rng=self.rng if rng is None else rng,
+                                          state=self.state if own else state, **inputs)
+        if own:
+            self.state = decision.next_state
+        return decision
 
     def act(self, obs: np.ndarray, env: Any) -> tuple[int, Decision]:
         """The supervised action in ``env``'s current state (scene read off the live env).
 
         If ``env``'s wrapper chain holds a :class:`record.runner.wrappers.LogRecorder`, the decision is
-        handed to it, so the next ``env.step(action)`` logs it.
+        handed to it, so the next ``env.step(action)`` logs it. With stateful terms, the
+        episode state starts afresh when the env's step counter is 0, and deciding twice in the
+        same step decides both times from the state of that step.
         """
+        self._episode_state(env)
         decision = self.decide(obs, scene_from_env(env))
         recorder = _find_recorder(env)
         if recorder is not None:
             recorder.observe_decision(decision)
         return int(decision.action), decision
+
+    def _episode_state(self, env: Any) -> None:
+        """Set :attr:`state` for a decision in ``env``'s current step (stateful profiles)."""
+        steps = getattr(env.unwrapped, "steps", None)
+        if not self.supervisor.stateful_names or not isinstance(steps, int):
+            return
+        key = (id(env.unwrapped), steps)
+        if self._last_act is not None and self._last_act[0] == key:
+            self.state = self._last_act[1]
+        elif steps == 0:
+            self.reset(dt_s=policy_dt_s(env))
+        self._last_act = (key, self.state)
 
 
 def _find_recorder(env: Any) -> Any:

@@ -38,13 +38,18 @@ from record.runner.supervised import SupervisedPolicy
 from record.sim.scenes import env_name, live_scene_columns, scene_from_env
 from scps.costs import custom_term_names
 from scps.errors import ScpsError
+from scps.history import EpisodeState
+from scps.scene import SceneBatch
 from scps.supervisor import Assessment, Decision, Supervisor
 
 
-def _info(assessment: Assessment) -> dict[str, Any]:
-    return {"permissible": assessment.permissible, "violation": assessment.violation,
+def _info(assessment: Assessment, state: EpisodeState | None) -> dict[str, Any]:
+    info = {"permissible": assessment.permissible, "violation": assessment.violation,
             "cost": assessment.cost, "constraints": assessment.constraints,
             "norms": assessment.norms, "ttc_front_s": assessment.ttc_front_s}
+    if state is not None:
+        info["state"] = {name: values[0] for name, values in state.columns().items()}
+    return info
 
 
 class SupervisedEnv(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
@@ -55,6 +60,11 @@ class SupervisedEnv(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
     ``constraints`` and ``norms`` by name, ``ttc_front_s``. :meth:`action_masks` returns the
     permissible set of the current state (a bool array of length n_actions), which is how
     SB3-contrib's MaskablePPO learns only among actions the supervisor permits.
+
+    With stateful terms in the profile, the wrapper keeps the episode's state
+    (:attr:`state`): ``reset`` starts it afresh, ``step(action)`` advances it with the executed
+    action from the state it assessed; ``info["scps"]["state"]`` holds its values by
+    ``<term>.<name>``, like the log's state columns.
 
     Args:
         env: an environment of highway-env's straight-road highway family.
@@ -71,21 +81,34 @@ class SupervisedEnv(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         gym.Wrapper.__init__(self, env)
         self.supervisor = supervisor
         self._assessment: Assessment | None = None
+        self.state: EpisodeState | None = None
+        self._scene: SceneBatch | None = None  # the scene the current state was assessed in
 
     def _assess(self) -> Assessment:
-        self._assessment = self.supervisor.assess(scene_from_env(self.env))
+        self._scene = scene_from_env(self.env)
+        self._assessment = self.supervisor.assess(self._scene, state=self.state)
         return self._assessment
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
-        """Reset the environment; ``info["scps"]`` assesses the first state."""
+        """Reset the environment (and the episode state); ``info["scps"]`` assesses the first
+        state."""
         obs, info = self.env.reset(seed=seed, options=options)
-        return obs, {**info, "scps": _info(self._assess())}
+        self.state = self.supervisor.initial_state(dt_s=policy_dt_s(self.env)) \
+            if self.supervisor.stateful_names else None
+        return obs, {**info, "scps": _info(self._assess(), self.state)}
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        """Step the environment; ``info["scps"]`` assesses the state reached."""
+        """Step the environment (and advance the episode state); ``info["scps"]`` assesses the
+        state reached."""
+        state = self.state
+        if state is not None:
+            scene = self._scene if self._scene is not None else scene_from_env(self.env)
+            state = self.supervisor.advance(state, scene, int(action))
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated, truncated, {**info, "scps": _info(self._assess())}
+        self.state = state
+        return obs, reward, terminated, truncated, {**info, "scps": _info(self._assess(),
+                                                                          self.state)}
 
     def action_masks(self) -> np.ndarray:
         """(n_actions,) bool: the permissible actions of the current state."""

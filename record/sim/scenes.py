@@ -187,19 +187,59 @@ def batch_scene_columns(sim: Any, row: int) -> dict[str, np.ndarray]:
     return columns
 
 
-def recost(columns: Mapping[str, np.ndarray], profile: Any) -> Any:
+def recost(columns: Mapping[str, np.ndarray], profile: Any, dt_s: float | None = None) -> Any:
     """Constraint and norm costs of every logged step under ``profile``, from the logged scenes.
 
+    Stateful terms re-run the logged history (:func:`history`); ``dt_s`` is then needed.
+
     Args:
-        columns: log step columns (see :func:`scenes_from_columns`).
+        columns: log step columns (see :func:`scenes_from_columns`; with stateful terms also
+            ``step`` and ``action``), whole episodes in logged order.
         profile: a :class:`scps.profiles.Profile`.
+        dt_s: the log's policy period [s] (:func:`logged_dt_s`).
 
     Returns:
         A :class:`scps.costs.CostBreakdown` with (N, 5) arrays.
     """
-    from scps.costs import evaluate
+    from scps.costs import evaluate_terms, profile_terms
 
-    return evaluate(scenes_from_columns(columns), profile)
+    terms = profile_terms(profile)
+    if any(term.stateful is not None for term in terms):
+        return history(columns, profile, dt_s).costs
+    return evaluate_terms(scenes_from_columns(columns), profile, terms)
+
+
+def history(columns: Mapping[str, np.ndarray], profile: Any, dt_s: float | None) -> Any:
+    """Every logged step's costs and stateful terms' states under ``profile``, re-running the
+    logged history: each episode from its first step (``step`` = 0), with the logged executed
+    actions, in logged order (:func:`scps.history.evaluate_history`).
+
+    Returns:
+        A :class:`scps.history.History`.
+
+    Raises:
+        ScpsError: no ``dt_s``, or the steps are not whole episodes in logged order.
+    """
+    from scps.costs import profile_terms
+    from scps.history import evaluate_history
+
+    if dt_s is None:
+        raise ScpsError("re-costing stateful terms needs the log's policy period (dt_s)")
+    step = np.asarray(columns["step"], dtype=np.int64)
+    starts = step == 0
+    follows = np.concatenate([[False], step[1:] == step[:-1] + 1])
+    if len(step) and not (starts | follows).all():
+        bad = int(np.argmin(starts | follows))
+        raise ScpsError(f"stateful terms need whole episodes in logged order; row {bad} is step "
+                        f"{int(step[bad])} after step {int(step[bad - 1]) if bad else '-'}")
+    return evaluate_history(scenes_from_columns(columns), profile, profile_terms(profile),
+                            starts=starts, actions=np.asarray(columns["action"]), dt_s=dt_s)
+
+
+def logged_dt_s(env_config: Mapping[str, Any]) -> float:
+    """The policy period [s] of a logged environment configuration (``1 / policy_frequency``,
+    highway-env's default 1 Hz when unset)."""
+    return 1.0 / float(env_config.get("policy_frequency", 1))
 
 
 def ego_lanes(columns: Mapping[str, np.ndarray]) -> np.ndarray:
