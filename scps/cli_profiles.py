@@ -66,6 +66,7 @@ def _check(file: str) -> int:
     for term in terms:
         if not term.builtin:
             params = ", ".join(f"{k}={v!r}" for k, v in term.params.items()) or "no params"
-            print(f"custom {term.kind}: {term.name} = {term.spec}, weight {term.weight:g}, "
-                  f"{params}")
+            memory = " (stateful)" if term.stateful is not None else ""
+            print(f"custom {term.kind}{memory}: {term.name} = {term.spec}, weight "
+                  f"{term.weight:g}, {params}")
     return 0
