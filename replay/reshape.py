@@ -27,8 +27,8 @@ from numpy.typing import NDArray
 from record.logs.logread import run_config
 from record.sim.scenes import history, logged_dt_s, recost
 from scps.costs import CONSTRAINT_NAMES, NORM_NAMES, profile_terms
-from scps.history import SEPARATOR
 from scps.errors import FieldError, ScpsError
+from scps.history import SEPARATOR
 from scps.profiles import Profile, load_profile, parse_profile
 from scps.shaping import METHODS, ShapeResult, shape
 from scps.supervisor import softmax

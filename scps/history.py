@@ -80,7 +80,7 @@ class EpisodeState:
         if len(rows) != other.rows or set(other.terms) != set(self.terms):
             raise ValueError(f"replace_rows: {len(rows)} rows from a state of {other.rows} rows "
                              f"and terms {sorted(other.terms)} (this one: {sorted(self.terms)})")
-        out = {}
+        out: dict[str, State] = {}
         for name, state in self.terms.items():
             out[name] = {}
             for key, value in state.items():

@@ -136,7 +136,7 @@ def _resume_problem(term: CostTerm, profile: Profile, scenes: SceneBatch, action
     for row in range(first, len(scenes)):
         if row == middle:
             buffer = io.BytesIO()
-            np.savez(buffer, **state.to_arrays())
+            np.savez(buffer, **state.to_arrays())  # type: ignore[arg-type]
             buffer.seek(0)
             with np.load(buffer) as stored:
                 state = EpisodeState.from_arrays(dict(stored))

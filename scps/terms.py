@@ -25,7 +25,8 @@ episode (shape (N, ...)); it is explicit, deterministic and serialisable
 (:class:`scps.history.EpisodeState` carries the states of a profile's stateful terms). ``update``
 gets the scene and context the decision was taken in, the (N,) executed actions and the policy
 period ``dt_s`` [s] (the time from this decision to the next; ``cost`` gets it too, to look
-ahead), and returns the state the next decision is taken in; it must not modify its input. Online, the supervisor keeps the state per episode and row; offline,
+ahead), and returns the state the next decision is taken in; it must not modify its input.
+Online, the supervisor keeps the state per episode and row; offline,
 :func:`scps.history.evaluate_history` re-runs the logged history in logged order.
 
 User terms (:class:`CustomTerm`) are named in a profile as ``module:function``. Importing them
@@ -100,9 +101,9 @@ def as_stateful(value: Any) -> StatefulTerm | None:
     ``initial``, ``cost`` and ``update`` attributes), or None for a plain term function."""
     if isinstance(value, StatefulTerm):
         return value
-    parts = [getattr(value, name, None) for name in ("initial", "cost", "update")]
-    if all(callable(part) for part in parts):
-        return StatefulTerm(*parts)
+    initial, cost, update = (getattr(value, name, None) for name in ("initial", "cost", "update"))
+    if callable(initial) and callable(cost) and callable(update):
+        return StatefulTerm(initial, cost, update)
     return None
 
 
@@ -373,8 +374,8 @@ class CustomTerm:
         return json.dumps(dict(self.params), sort_keys=True)
 
 
-#: (function spec, code_dir) -> the imported callable
-_IMPORTED: dict[tuple[str, str | None], TermFunction] = {}
+#: (function spec, code_dir) -> the imported callable (or StatefulTerm)
+_IMPORTED: dict[tuple[str, str | None], Any] = {}
 
 
 def _import_module(module_name: str, code_dir: str | None) -> Any:

@@ -44,6 +44,7 @@ def run(profile: Profile, scenes: list[SceneBatch], actions: list[int], dt_s: fl
     for scene, action in zip(scenes, actions, strict=True):
         decision = supervisor.decide(scene, q_values=np.zeros(5), state=state)
         values.append(decision.norms[name])
+        assert decision.state is not None
         states.append(decision.state)
         state = supervisor.advance(state, scene, action)
     return np.array(values), states
@@ -184,11 +185,12 @@ def test_online_equals_offline_on_random_episodes() -> None:
     terms = profile_terms(STATEFUL)
     history = evaluate_history(scenes, STATEFUL, terms, starts=starts, actions=actions, dt_s=1.0)
     supervisor = Supervisor(STATEFUL)
-    state = None
+    state = supervisor.initial_state(dt_s=1.0)
     for row in range(60):
         if starts[row]:
             state = supervisor.initial_state(dt_s=1.0)
         decision = supervisor.decide(scenes[row], q_values=rng.normal(size=5), state=state)
+        assert decision.state is not None
         for name in supervisor.stateful_names:
             assert decision.norms[name].tobytes() == history.costs.norms[name][row].tobytes()
         assert decision.cost.tobytes() == history.costs.cost[row].tobytes()
@@ -213,6 +215,7 @@ def test_decide_batch_rows_are_their_own_episodes() -> None:
             assert one.next_state is not None and batch.next_state is not None
             assert one.next_state.equals(batch.next_state.take(i))
             singles[i] = one.next_state
+        assert batch.next_state is not None
         batch_state = batch.next_state
     assert stack_states(singles).equals(batch_state)
 
@@ -223,7 +226,7 @@ def test_state_round_trips_through_npz() -> None:
     scenes = random_scenes(np.random.default_rng(0), 3)
     state = supervisor.advance(state, scenes, [0, 2, 1])
     buffer = io.BytesIO()
-    np.savez(buffer, **state.to_arrays())
+    np.savez(buffer, **state.to_arrays())  # type: ignore[arg-type]
     buffer.seek(0)
     with np.load(buffer) as stored:
         back = EpisodeState.from_arrays(dict(stored))

@@ -230,7 +230,8 @@ def test_decide_equals_its_row_of_decide_batch_exactly(
     supervisor = Supervisor(profile, method=method, delta=delta, beta=beta, filter=use_filter,
                             temperature=temperature)
     draw = np.random.default_rng(seed) if sample else None
-    batch = supervisor.decide_batch(scenes, rng=draw, **{kind: given_outputs})
+    inputs: dict[str, Any] = {kind: given_outputs}
+    batch = supervisor.decide_batch(scenes, rng=draw, **inputs)
     draw = np.random.default_rng(seed) if sample else None  # the same draws, state by state
     for i in range(n):
         one = supervisor.decide(scenes[i], rng=draw, **{kind: given_outputs[i]})
