@@ -34,8 +34,9 @@ from scps.terms import CostTerm, State
 
 #: separator of ``<term>.<state name>`` in flat names (log columns, :meth:`EpisodeState.to_arrays`)
 SEPARATOR = "."
-#: the key of the policy period in :meth:`EpisodeState.to_arrays`
+#: the keys of the policy period and the row count in :meth:`EpisodeState.to_arrays`
 DT_KEY = "dt_s"
+ROWS_KEY = "rows"
 
 
 def stateful_terms(terms: Iterable[CostTerm]) -> tuple[CostTerm, ...]:
@@ -95,9 +96,9 @@ class EpisodeState:
                 for name, state in self.terms.items() for key, value in state.items()}
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """A flat name -> array form (``dt_s`` and ``<term>.<name>``) that ``np.savez`` stores
-        and :meth:`from_arrays` reads back identically."""
-        out: dict[str, np.ndarray] = {DT_KEY: np.array(self.dt_s)}
+        """A flat name -> array form (``dt_s``, ``rows`` and ``<term>.<name>``) that
+        ``np.savez`` stores and :meth:`from_arrays` reads back identically."""
+        out: dict[str, np.ndarray] = {DT_KEY: np.array(self.dt_s), ROWS_KEY: np.array(self.rows)}
         for name, state in self.terms.items():
             out.update((f"{name}{SEPARATOR}{key}", np.array(value)) for key, value in state.items())
         return out
@@ -105,23 +106,23 @@ class EpisodeState:
     @classmethod
     def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> EpisodeState:
         """The state :meth:`to_arrays` wrote (dtypes and values exactly)."""
-        if DT_KEY not in arrays:
-            raise ValueError(f"an EpisodeState needs {DT_KEY!r}; got the keys {sorted(arrays)}")
+        if DT_KEY not in arrays or ROWS_KEY not in arrays:
+            raise ValueError(f"an EpisodeState needs {DT_KEY!r} and {ROWS_KEY!r}; got the keys "
+                             f"{sorted(arrays)}")
         terms: dict[str, State] = {}
-        rows = None
+        rows = int(arrays[ROWS_KEY])
         for flat, value in arrays.items():
-            if flat == DT_KEY:
+            if flat in (DT_KEY, ROWS_KEY):
                 continue
             name, sep, key = flat.partition(SEPARATOR)
             if not sep:
                 raise ValueError(f"EpisodeState array {flat!r} is not named <term>.<name>")
             value = np.asarray(value)
-            if rows is not None and len(value) != rows:
-                raise ValueError(f"EpisodeState array {flat!r} has {len(value)} rows, "
-                                 f"expected {rows}")
-            rows = len(value)
+            if value.ndim == 0 or len(value) != rows:
+                raise ValueError(f"EpisodeState array {flat!r} has shape {value.shape}, "
+                                 f"expected {rows} rows")
             terms.setdefault(name, {})[key] = _frozen(np.array(value))
-        return cls(_period(float(arrays[DT_KEY])), 0 if rows is None else rows, terms)
+        return cls(_period(float(arrays[DT_KEY])), rows, terms)
 
     def equals(self, other: EpisodeState) -> bool:
         """Bit-for-bit equality (period, rows, names, dtypes and values)."""

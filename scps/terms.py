@@ -237,6 +237,8 @@ def checked_state(term: CostTerm, value: Any, n_rows: int, what: str,
     if like is not None and sorted(value) != sorted(like):
         raise CostTermError(f"{where} a state named {sorted(value)}, expected the names "
                             f"{sorted(like)} of the state it was given")
+    if not value:
+        raise CostTermError(f"{where} an empty state; a stateful term keeps at least one array")
     out: State = {}
     for key, array in value.items():
         if not isinstance(key, str) or not NAME_PATTERN.match(key):

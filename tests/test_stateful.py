@@ -16,6 +16,7 @@ import pytest
 from costs_reference import random_scenes
 
 from scps.costs import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, evaluate_terms, profile_terms
+from scps.errors import ScpsError
 from scps.history import EpisodeState, evaluate_history, stack_states
 from scps.profiles import Profile, load_profile
 from scps.scene import SceneBatch, make_scene, stack_scenes
@@ -292,6 +293,8 @@ mutates_term = StatefulTerm(init, cost, mutates)
 leaky_term = StatefulTerm(init, leaky_cost, lambda s, sc, c, a, dt, **p: {"t": s["t"] + dt})
 nan_term = StatefulTerm(init, cost, nan_update)
 renames_term = StatefulTerm(init, cost, renames)
+empty_term = StatefulTerm(lambda n, **p: {}, cost, renames)
+listed_term = StatefulTerm(lambda n, **p: {"t": [0.0] * n}, cost, renames)
 
 class AsClass:
     initial = staticmethod(init)
@@ -309,6 +312,8 @@ class AsClass:
     ("nan_term", r"update\(\) returned NaN in state 't'"),
     ("renames_term", r"update\(\) returned a state named \['u'\], expected the names \['t'\]"),
     ("leaky_term", r"rows mix"),
+    ("empty_term", r"initial\(\) returned an empty state"),
+    ("listed_term", r"initial\(\) returned state 't' of type list, expected a numpy array"),
 ])
 def test_profiles_check_reports_a_bad_stateful_term(tmp_path: Path, name: str,
                                                     message: str) -> None:
@@ -331,3 +336,25 @@ def test_profiles_check_passes_the_examples_and_a_class(tmp_path: Path) -> None:
     profile = dataclasses.replace(CAUTIOUS, custom_norms=(term,))
     terms, problems = check_profile_terms(profile)
     assert problems == [] and terms[-1].stateful is not None
+
+
+def test_offline_rerun_needs_whole_episodes_and_the_period() -> None:
+    from record.sim.scenes import history, recost
+
+    columns = {"step": np.array([0, 1, 3]), "action": np.array([1, 1, 1])}
+    with pytest.raises(ScpsError, match="whole episodes in logged order; row 2 is step 3"):
+        history(columns, STATEFUL, 1.0)
+    with pytest.raises(ScpsError, match="needs the log's policy period"):
+        recost(columns, STATEFUL)
+    with pytest.raises(ScpsError, match="must begin with an episode start"):
+        evaluate_history(stack_scenes([ALONE, ALONE]), STATEFUL, profile_terms(STATEFUL),
+                         starts=np.array([False, True]), actions=np.array([1, 1]), dt_s=1.0)
+
+
+def test_profiles_check_command_on_the_examples(capsys: pytest.CaptureFixture[str]) -> None:
+    from scps.cli import main
+
+    assert main(["profiles", "check", str(EXAMPLES / "stateful.toml")]) == 0
+    out = capsys.readouterr().out
+    for name in ("LaneChangeCooldownNorm", "SustainedTailgatingNorm", "ReturnRightNorm"):
+        assert f"custom norm (stateful): {name} = scps.examples." in out
