@@ -152,6 +152,13 @@ class EpisodeSteps:
         task: the task (configuration and experiment).
         episode: the episode index within the experiment.
         dt_s: the policy period [s].
+
+    Attributes:
+        state: the episode's :class:`scps.history.EpisodeState` for the profile's stateful
+            terms (None without any): the next decision is taken in it; :meth:`outcome`
+            advances it to the decided action's ``next_state``. A batched decision of several
+            rows stacks the rows' states (``scps.history.stack_states``) and gives row i
+            ``decision[i]``'s.
     """
 
     def __init__(self, agent: Any, supervisor: Supervisor, task: Task, episode: int,
