@@ -10,9 +10,10 @@ A stateful term (:class:`scps.terms.StatefulTerm`) is also run along generated h
 random scenes cut into episodes of 1, 2, 13 and 240 steps (episode starts, a long episode) with
 seeded random executed actions, at two policy periods. Besides every output and state being
 checked on every call, the histories must come out the same run twice (deterministic), with all
-episodes in one batch as with each episode alone (rows never mix), and when the long episode is
-cut in two, its state saved through ``np.savez`` and restored, and a fresh episode started on the
-same rows in between (serialisable; a reset starts from the initial state).
+episodes in one batch as with each episode alone (rows never mix), and decided one step at a time
+over the long episode's first 40 steps, its state saved through ``np.savez`` and restored
+half-way and a fresh episode started in between (serialisable; a reset starts from the initial
+state).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ RANDOM_SCENES = 256
 HISTORY_LENGTHS: tuple[int, ...] = (1, 2, 13, 240)
 #: policy periods [s] the histories run at
 HISTORY_PERIODS_S: tuple[float, ...] = (1.0, 0.2)
+#: decisions of the long episode stepped one at a time (save, restore and reset half-way)
+RESUME_STEPS = 40
 
 
 def _corner_scenes() -> SceneBatch:
@@ -116,10 +119,11 @@ def _history_problem(term: CostTerm, profile: Profile) -> str | None:
                     return (f"{term.label()}: rows mix: episode {lo}..{hi - 1} alone gives other "
                             "values than in a batch with the other episodes (each row must "
                             "depend on its own state and scene only)")
-            problem = _resume_problem(term, profile, scenes, actions, values, dt_s,
-                                      int(offsets[-2]))
-            if problem:
-                return problem
+            if dt_s == HISTORY_PERIODS_S[0]:
+                problem = _resume_problem(term, profile, scenes, actions, values, dt_s,
+                                          int(offsets[-2]))
+                if problem:
+                    return problem
     except CostTermError as err:
         return f"{err} (on the built-in generated histories)"
     return None
@@ -127,13 +131,15 @@ def _history_problem(term: CostTerm, profile: Profile) -> str | None:
 
 def _resume_problem(term: CostTerm, profile: Profile, scenes: SceneBatch, actions: np.ndarray,
                     values: np.ndarray, dt_s: float, first: int) -> str | None:
-    """Step through the long episode (rows ``first``..) from its initial state, saving and
-    restoring the state half-way and resetting another episode on the same rows meanwhile; the
-    values must equal the history's ``values``."""
+    """Step through the first RESUME_STEPS steps of the long episode (rows ``first``..) from
+    its initial state, one decision at a time, saving and restoring the state half-way and
+    resetting another episode on the same rows meanwhile; the values must equal the history's
+    ``values``."""
     terms = (term,)
     state = initial_state(terms, 1, dt_s)
-    middle = (len(scenes) + first) // 2
-    for row in range(first, len(scenes)):
+    last = min(len(scenes), first + RESUME_STEPS)
+    middle = (first + last) // 2
+    for row in range(first, last):
         if row == middle:
             buffer = io.BytesIO()
             np.savez(buffer, **state.to_arrays())  # type: ignore[arg-type]

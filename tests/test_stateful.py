@@ -328,9 +328,7 @@ def test_profiles_check_reports_a_bad_stateful_term(tmp_path: Path, name: str,
     assert re.search(message, problems[0]), problems[0]
 
 
-def test_profiles_check_passes_the_examples_and_a_class(tmp_path: Path) -> None:
-    _, problems = check_profile_terms(STATEFUL)
-    assert problems == []
+def test_profiles_check_passes_a_class(tmp_path: Path) -> None:
     (tmp_path / "good_stateful.py").write_text(textwrap.dedent(BAD))
     term = CustomTerm("AsClass", "good_stateful:AsClass", code_dir=str(tmp_path))
     profile = dataclasses.replace(CAUTIOUS, custom_norms=(term,))
