@@ -26,8 +26,10 @@ FIELD_FLAGS = {"deltas": "--sweep"}
 
 _EPILOG = """\
 Every setting defaults to the log's own, so a bare replay reproduces the logged distributions.
-With another --profile every constraint and norm is recomputed from the logged scenes; with
-another --temperature the base distribution is the softmax of the logged Q-values.
+With another --profile every constraint and norm is recomputed from the logged scenes (norms
+with memory along the logged history: each step's counterfactual keeps what the logged episode
+did before it); with another --temperature the base distribution is the softmax of the logged
+Q-values.
 
 --episodes SEL: episode numbers and inclusive ranges, comma-separated, e.g. 0,3,5-9 (default
 all); every selected episode must be in the log.
