@@ -646,18 +646,22 @@ class BatchHighway:
         lateral = np.abs((x * -0.0) + (y - self.lane[:, 0] * _WIDTH))
         return (lateral <= _WIDTH / 2 + 0) & (x >= -_VLEN) & (x < _LANE_LENGTH + _VLEN)
 
-    def reward(self) -> np.ndarray:
-        """(B,) ``HighwayEnv._reward`` of the ego."""
-        cfg = self.config
+    def reward_terms(self) -> dict[str, np.ndarray]:
+        """(B,) each: ``HighwayEnv._rewards`` of the ego (``info["rewards"]``), in its order."""
         forward_speed = self.speed[:, 0] * np.cos(self.heading[:, 0])
-        low, high = cfg["reward_speed_range"]
+        low, high = self.config["reward_speed_range"]
         scaled_speed = 0 + (forward_speed - low) * (1 - 0) / (high - low)
-        rewards = {
+        return {
             "collision_reward": self.crashed[:, 0].astype(np.float64),
             "right_lane_reward": self.target_lane[:, 0] / max(self.lanes - 1, 1),
             "high_speed_reward": np.clip(scaled_speed, 0, 1),
             "on_road_reward": self.on_road().astype(np.float64),
         }
+
+    def reward(self) -> np.ndarray:
+        """(B,) ``HighwayEnv._reward`` of the ego."""
+        cfg = self.config
+        rewards = self.reward_terms()
         reward: Any = 0
         for name, value in rewards.items():
             reward = reward + cfg.get(name, 0) * value
