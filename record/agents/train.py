@@ -120,19 +120,28 @@ def _training_env(env_config: dict[str, Any], fast_sim: bool) -> Any:
 
 
 def _make_vec_env(config: TrainConfig, sim: str = "auto") -> Any:
+    """The training environments: all ``n_envs`` in one batch simulator
+    (:class:`record.sim.vecenv.BatchHighwayVecEnv`, one process) where :func:`uses_batch`, else
+    highway-env (one environment in this process, or ``n_envs`` subprocesses). Both give the
+    same transitions for the same seed, so the same training (``tests/test_train.py``)."""
     from functools import partial
 
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
     from record.runner.run import uses_batch
-    from record.sim.batchsim import BatchHighwayEnv
     from record.sim.envs import ENV_ID
+    from record.sim.vecenv import BatchHighwayVecEnv
 
     _, env_config = resolve_env(config.env)
+    if uses_batch(config.env, sim):
+        # as make_vec_env seeds: the action space of the first environment, the resets
+        batch = BatchHighwayVecEnv(config.n_envs, config=env_config, env_id=ENV_ID)
+        batch.action_space.seed(config.seed)
+        batch.seed(config.seed)
+        return VecMonitor(batch)
     vec_cls = SubprocVecEnv if config.n_envs > 1 else DummyVecEnv
-    factory = partial(BatchHighwayEnv, env_config, env_id=ENV_ID) \
-        if uses_batch(config.env, sim) else partial(_training_env, env_config, fast_sim_installed())
+    factory = partial(_training_env, env_config, fast_sim_installed())
     return make_vec_env(factory, n_envs=config.n_envs, seed=config.seed, vec_env_cls=vec_cls)
 
 

@@ -23,7 +23,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help=f"total environment steps ({d.timesteps})")
     parser.add_argument("--seed", type=int, default=d.seed, help=f"random seed ({d.seed})")
     parser.add_argument("--n-envs", type=int, default=d.n_envs,
-                        help="parallel environments (subprocesses when > 1); gradient steps per "
+                        help="parallel environments: all in one batch simulator (--sim batch / "
+                        "auto), or highway-env subprocesses when > 1; gradient steps per "
                         f"update scale with it to keep one update per transition ({d.n_envs})")
     parser.add_argument("--env", default=d.env, help=f"training environment ({d.env})")
     parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
