@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, str] = {
     "train": "record.cli.train",
     "record": "record.cli.record",
     "verify": "record.cli.verify",
+    "export": "record.cli.export",
     "replay": "replay.cli",
     "analyze": "analyze.cli",
 }

@@ -1,0 +1,121 @@
+"""``scps export minari``: a log round-trips through Minari field by field, exactly; the final
+observations equal highway-env's re-run of each episode; recover_environment gives the logged
+environment; refusals name the problem."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+minari = pytest.importorskip("minari")
+
+from record.logs.logread import logged_terms, read_columns  # noqa: E402
+from scps.cli import main  # noqa: E402
+from scps.shaping import shape  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _datasets_here(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+
+
+def _highway_env_final_observation(config: dict, seed: int, actions: np.ndarray) -> np.ndarray:
+    """The observation after replaying ``actions`` in highway-env itself (independent of the
+    batch simulator the export re-simulates with)."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401
+
+    env = gym.make("highway-fast-v0", config=config)
+    env.reset(seed=seed)
+    for action in actions:
+        obs, *_ = env.step(int(action))
+    env.close()
+    return np.asarray(obs)
+
+
+def test_a_log_round_trips_through_minari_exactly(recorded_log: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["export", "minari", str(recorded_log), "--dataset-id", "scps/test/rt-v0"]) == 0
+    assert "3 episodes" in capsys.readouterr().out
+    dataset = minari.load_dataset("scps/test/rt-v0")
+    raw, columns = read_columns(recorded_log)
+    config = json.loads(raw.metadata["env_config"])
+    terms = [t["name"] for t in logged_terms(raw.metadata)]
+    ends = np.cumsum([e.length for e in raw.episodes])
+    episodes = list(dataset.iterate_episodes())
+    assert len(episodes) == len(raw.episodes) == 3
+    for logged, episode, end in zip(raw.episodes, episodes, ends, strict=True):
+        rows = slice(int(end - logged.length), int(end))
+        t = logged.length
+
+        def column(name: str, rows: slice = rows) -> np.ndarray:
+            return columns[name][rows]
+
+        assert episode.observations.shape == (t + 1, 5, 5) and episode.observations.dtype == np.float32
+        assert np.array_equal(episode.observations[:t], column("observation"))
+        assert np.array_equal(episode.observations[t], _highway_env_final_observation(
+            config, int(logged.seed), column("action")))
+        assert np.array_equal(episode.actions, column("action"))
+        assert np.array_equal(episode.rewards, column("reward"))
+        assert np.array_equal(episode.terminations, column("is_terminal"))
+        assert np.array_equal(episode.truncations, column("truncated"))
+        infos = episode.infos
+        assert set(infos) == {"q_values", "probs_base", "probs_filtered", "probs_shaped",
+                              "violation", "cost", "beta", "kl", "branch", "action_mask",
+                              "has_decision", *(f"costs/{name}" for name in terms)}
+        for name in ("q_values", "probs_base", "probs_filtered", "probs_shaped", "violation",
+                     "cost", "beta", "kl", "branch"):
+            assert np.array_equal(infos[name][:t], column(name)), name
+            assert np.isnan(infos[name][t]).all() if name != "branch" else infos[name][t] == -1
+        assert sorted(k for k in infos if k.startswith("costs/")) == \
+            sorted(f"costs/{name}" for name in terms) and len(terms) >= 8
+        for name in terms:
+            assert np.array_equal(infos[f"costs/{name}"][:t], column(name)), name
+            assert np.isnan(infos[f"costs/{name}"][t]).all()
+        mask = shape(np.full((t, 5), 0.2), cost=column("cost"), violation=column("violation"),
+                     method="filter", filter=True).permissible
+        assert np.array_equal(infos["action_mask"], np.concatenate([mask, np.zeros((1, 5), bool)]))
+        assert (~infos["action_mask"][:t]).any() or (column("violation") == 0).all()
+        assert infos["has_decision"].tolist() == [True] * t + [False]
+        assert dataset.episode_indices is not None
+    assert sum(len(e) for e in episodes) == len(columns["action"]) == dataset.total_steps
+    env = dataset.recover_environment()
+    assert env.spec.id == "highway-fast-v0" and env.unwrapped.config["vehicles_count"] == \
+        config["vehicles_count"] and env.unwrapped.config["duration"] == config["duration"]
+    first = raw.episodes[0]
+    obs, _ = env.reset(seed=int(first.seed))
+    assert np.array_equal(obs, columns["observation"][0])
+    env.close()
+
+
+def test_refusals_name_the_problem(recorded_log: Path, tmp_path: Path,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["export", "minari", str(recorded_log), "--dataset-id", "scps/test/once-v0"]) == 0
+    capsys.readouterr()
+    assert main(["export", "minari", str(recorded_log), "--dataset-id", "scps/test/once-v0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("scps export: error: Minari refused dataset 'scps/test/once-v0': ") \
+        and "already exists" in err and err.count("\n") == 1
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["export", "minari", str(empty), "--dataset-id", "scps/test/none-v0"]) == 2
+    assert capsys.readouterr().err.startswith("scps export: error: ")
+
+
+def test_an_episode_that_does_not_resimulate_to_its_log_is_refused(recorded_log: Path) -> None:
+    import dataclasses
+
+    from record.logs.to_minari import ExportError, final_observations, read_episodes
+
+    env_id, config, episodes = read_episodes([recorded_log])
+    assert len(final_observations(env_id, config, episodes)) == 3
+    columns = dict(episodes[1].columns)
+    columns["reward"] = columns["reward"].copy()
+    columns["reward"][2] += 1e-12
+    episodes[1] = dataclasses.replace(episodes[1], columns=columns)
+    with pytest.raises(ExportError, match=r"episode 1 \(seed \d+\) step 2: the re-simulated reward "
+                       "differs from the logged one"):
+        final_observations(env_id, config, episodes)
