@@ -119,3 +119,17 @@ def test_an_episode_that_does_not_resimulate_to_its_log_is_refused(recorded_log:
     with pytest.raises(ExportError, match=r"episode 1 \(seed \d+\) step 2: the re-simulated reward "
                        "differs from the logged one"):
         final_observations(env_id, config, episodes)
+
+
+def test_the_docs_offline_training_example_runs(recorded_log: Path) -> None:
+    """docs/minari.md's 10-line behaviour-cloning example, on an export of the test log."""
+    import re
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "minari.md").read_text(encoding="utf-8")
+    code = re.search(r"## Train an offline agent.*?```python\n(.*?)```", doc, re.S)
+    assert code is not None and len(code.group(1).strip().splitlines()) == 10
+    assert main(["export", "minari", str(recorded_log), "--dataset-id",
+                 "scps/highway/cautious-v0"]) == 0
+    scope: dict[str, object] = {}
+    exec(compile(code.group(1), "docs/minari.md", "exec"), scope)  # noqa: S102
+    assert scope["reward"] is not None and isinstance(scope["terminated"], bool)

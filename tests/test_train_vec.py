@@ -56,8 +56,12 @@ def test_one_batched_environment_trains_bit_identically_to_before(
 
     built: list[Any] = []
     make = train_module._make_vec_env
-    monkeypatch.setattr(train_module, "_make_vec_env",
-                        lambda config, sim="auto": built.append(make(config, sim)) or built[-1])
+
+    def recording(config: TrainConfig, sim: str = "auto") -> Any:
+        built.append(make(config, sim))
+        return built[-1]
+
+    monkeypatch.setattr(train_module, "_make_vec_env", recording)
     now = train(_config(tmp_path / "now", short_env))
     assert isinstance(built[0], VecMonitor) and isinstance(built[0].venv, BatchHighwayVecEnv)
     monkeypatch.setattr(train_module, "_make_vec_env", _before_the_vecenv)

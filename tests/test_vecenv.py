@@ -46,7 +46,7 @@ def test_equals_dummy_vec_env_over_highway_env_with_the_supervisors_masks() -> N
     assert ours.observation_space == ref.observation_space
     assert ours.action_space == ref.action_space
     assert ref.seed(21) == ours.seed(21) == [21, 22, 23]
-    obs_r, obs_o = ref.reset(), ours.reset()
+    obs_r, obs_o = np.asarray(ref.reset()), ours.reset()
     assert obs_o.dtype == obs_r.dtype and np.array_equal(obs_o, obs_r)
     rng = np.random.default_rng(1)
     seen = {"dones": 0, "truncated": 0, "crashed": 0, "masked": 0}
@@ -58,12 +58,13 @@ def test_equals_dummy_vec_env_over_highway_env_with_the_supervisors_masks() -> N
             assert same(without(ref.reset_infos[i], "action", "scps"), ours.reset_infos[i]), step
         actions = rng.integers(5, size=n)
         out_r, out_o = ref.step(actions), ours.step(actions)
-        for name, want, have in zip(("obs", "rewards", "dones"), out_r[:3], out_o[:3], strict=True):
+        for k, name in enumerate(("obs", "rewards", "dones")):
+            want, have = np.asarray(out_r[k]), np.asarray(out_o[k])
             assert have.dtype == want.dtype and np.array_equal(have, want), f"step {step} {name}"
-        for want, have in zip(out_r[3], out_o[3], strict=True):
-            assert same(without(want, "scps"), have), f"step {step}: {want} vs {have}"
-            seen["truncated"] += int(want["TimeLimit.truncated"])
-            seen["crashed"] += int(want["crashed"])
+        for info_r, info_o in zip(out_r[3], out_o[3], strict=True):
+            assert same(without(info_r, "scps"), info_o), f"step {step}: {info_r} vs {info_o}"
+            seen["truncated"] += int(info_r["TimeLimit.truncated"])
+            seen["crashed"] += int(info_r["crashed"])
         seen["dones"] += int(out_r[2].sum())
     # autoresets after a crash and after the time limit, and masks that forbid something
     assert seen["truncated"] >= 1 and seen["crashed"] >= 1 and seen["masked"] >= 1, seen

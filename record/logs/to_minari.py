@@ -213,7 +213,7 @@ def _spec_carrier(spec: Any) -> Any:
 
     from record.sim.vector import observation_space
 
-    class LoggedEnvironment(gym.Env):  # type: ignore[type-arg]
+    class LoggedEnvironment(gym.Env):
         """The environment the logs were recorded in, as its spec only: never reset."""
 
         def __init__(self) -> None:

@@ -114,12 +114,12 @@ class BatchHighwayVecEnv(VecEnv):
             info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
         ended = np.flatnonzero(dones)
         if len(ended):
-            for i in ended:
-                infos[i]["terminal_observation"] = obs[i]
+            for row in ended:
+                infos[row]["terminal_observation"] = obs[row]
             self.rows.reset(ended, [None] * len(ended))
             obs = self.rows.sim.observe()
-            for i, info in zip(ended, self._infos(ended), strict=True):
-                self.reset_infos[i] = info
+            for row, info in zip(ended, self._infos(ended), strict=True):
+                self.reset_infos[row] = info
         self._masks = None
         return obs, reward.astype(np.float32), dones, infos
 

@@ -108,7 +108,7 @@ def _masked_info(values: dict[str, Any], rows: np.ndarray, into: dict[str, Any])
     return into
 
 
-class BatchHighwayVectorEnv(gym.vector.VectorEnv):  # type: ignore[type-arg]
+class BatchHighwayVectorEnv(gym.vector.VectorEnv):
     """N highway-env environments in one batch simulator, behind ``gymnasium.vector.VectorEnv``.
 
     Args:
@@ -232,7 +232,7 @@ class BatchHighwayVectorEnv(gym.vector.VectorEnv):  # type: ignore[type-arg]
 
     def _check_actions(self, actions: Any) -> np.ndarray:
         array = np.asarray(actions)
-        n_actions = self.single_action_space.n
+        n_actions = len(self.rows.sim.actions)
         if array.shape != (self.num_envs,) or array.dtype.kind not in "iu" or \
                 not ((array >= 0) & (array < n_actions)).all():
             raise ValueError(f"actions must be ({self.num_envs},) integers in [0, {n_actions}), "
