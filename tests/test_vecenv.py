@@ -75,7 +75,7 @@ def test_maskable_ppo_trains_on_it_with_the_masks() -> None:
     from sb3_contrib.common.maskable.utils import get_action_masks, is_masking_supported
 
     env = BatchHighwayVecEnv(4, config=CONFIG, supervisor=Supervisor("cautious"))
-    assert is_masking_supported(env)
+    assert is_masking_supported(env)  # before any reset, as MaskablePPO may ask
     env.seed(0)
     env.reset()
     assert np.array_equal(get_action_masks(env), env.action_masks())
@@ -89,7 +89,13 @@ def test_maskable_ppo_trains_on_it_with_the_masks() -> None:
 def test_refusals_name_the_reason() -> None:
     with pytest.raises(UnsupportedConfigError, match="action must be the default DiscreteMetaAction"):
         BatchHighwayVecEnv(2, config={"action": {"type": "ContinuousAction"}})
+    from gymnasium.error import ResetNeeded
+
     env = BatchHighwayVecEnv(2, config=CONFIG)
+    with pytest.raises(ResetNeeded, match="before calling reset"):
+        env.step(np.array([1, 1]))
+    with pytest.raises(ResetNeeded, match="before calling reset"):
+        BatchHighwayVecEnv(2, config=CONFIG, supervisor=Supervisor("cautious")).action_masks()
     with pytest.raises(AttributeError, match="without a supervisor"):
         env.env_method("action_masks")
     with pytest.raises(AttributeError, match="no method 'render'"):

@@ -122,6 +122,8 @@ def test_unsupported_configurations_are_refused_with_the_reason() -> None:
         with pytest.raises(UnsupportedConfigError, match=reason):
             gym.make_vec(ENV, num_envs=2, **kwargs)
     envs = BatchHighwayVectorEnv(2, config=CONFIG)
+    with pytest.raises(gym.error.ResetNeeded, match="before calling env.reset"):
+        envs.step(np.array([1, 1]))
     with pytest.raises(UnsupportedConfigError, match="does not render"):
         envs.render()
     with pytest.raises(UnsupportedConfigError, match=r"reset options \['config'\]"):

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from gymnasium.error import ResetNeeded
 from stable_baselines3.common.vec_env import VecEnv
 
 from record.sim.batchsim import UnsupportedConfigError
@@ -80,6 +81,7 @@ class BatchHighwayVecEnv(VecEnv):
                          gym.spaces.Discrete(len(self.rows.sim.actions)))
         self._actions = np.zeros(num_envs, dtype=np.int64)
         self._masks: np.ndarray | None = None
+        self._was_reset = False
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> np.ndarray:
@@ -92,6 +94,7 @@ class BatchHighwayVecEnv(VecEnv):
         self._reset_options()
         self.reset_infos = self._infos(np.arange(self.num_envs))
         self._masks = None
+        self._was_reset = True
         return self.rows.sim.observe()
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -107,6 +110,8 @@ class BatchHighwayVecEnv(VecEnv):
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """Step every environment; a finished one is reset (its generator continued) and its
         info carries ``terminal_observation``, as DummyVecEnv does."""
+        if not self._was_reset:
+            raise ResetNeeded("Cannot call step() before calling reset()")
         obs, reward, terminated, truncated, _ = self.rows.sim.step(self._actions.astype(np.int64))
         dones = terminated | truncated
         infos = self._infos(np.arange(self.num_envs), self._actions)
@@ -142,6 +147,8 @@ class BatchHighwayVecEnv(VecEnv):
         if self.supervisor is None:
             raise AttributeError("BatchHighwayVecEnv has no action_masks without a supervisor "
                                  "(BatchHighwayVecEnv(..., supervisor=Supervisor(...)))")
+        if not self._was_reset:
+            raise ResetNeeded("Cannot call action_masks() before calling reset()")
         if self._masks is None:
             n = self.action_space.n  # type: ignore[attr-defined]
             uniform = np.full((self.num_envs, n), 1.0 / n)
@@ -155,7 +162,8 @@ class BatchHighwayVecEnv(VecEnv):
         (a function of no argument returning that environment's mask)."""
         rows = list(self._get_indices(indices))
         if attr_name == "action_masks":
-            self.action_masks()  # raises AttributeError without a supervisor
+            if self.supervisor is None:
+                self.action_masks()  # raises the AttributeError naming what is missing
             return [lambda i=i: self.action_masks()[i] for i in rows]
         known = {"render_mode": None, "config": self.config,
                  "observation_space": self.observation_space, "action_space": self.action_space}

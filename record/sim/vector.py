@@ -148,6 +148,7 @@ class BatchHighwayVectorEnv(gym.vector.VectorEnv):
         self.rows = BatchRows(num_envs, config, env_id)
         self.num_envs = num_envs
         self.autoreset_mode = mode
+        self._was_reset = False
         self.metadata = {"render_modes": [], "autoreset_mode": mode}
         self.render_mode = None
         self.single_observation_space = observation_space()
@@ -181,6 +182,7 @@ class BatchHighwayVectorEnv(gym.vector.VectorEnv):
         rows = np.flatnonzero(mask)
         self.rows.reset(rows, [seeds[i] for i in rows])
         self._autoreset[mask] = False
+        self._was_reset = True
         return self.sim.observe(), _masked_info(self.rows.info_values(), mask, {})
 
     def _reset_mask(self, options: dict[str, Any] | None) -> np.ndarray:
@@ -205,6 +207,8 @@ class BatchHighwayVectorEnv(gym.vector.VectorEnv):
         at the previous call; ``SAME_STEP``: at this one) gets its reset observation and reset
         info; ``SAME_STEP`` keeps the step's in ``final_obs`` / ``final_info``.
         """
+        if not self._was_reset:
+            raise gym.error.ResetNeeded("Cannot call env.step() before calling env.reset()")
         actions = self._check_actions(actions)
         obs, reward, terminated, truncated, _ = self.sim.step(actions)
         step_info = {**self.rows.info_values(), "action": actions}
