@@ -36,9 +36,13 @@ def _highway_env_final_observation(config: dict, seed: int, actions: np.ndarray)
     return np.asarray(obs)
 
 
-def test_a_log_round_trips_through_minari_exactly(recorded_log: Path,
+@pytest.mark.parametrize("data_format", ["arrow", "hdf5"])
+def test_a_log_round_trips_through_minari_exactly(recorded_log: Path, data_format: str,
                                                   capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["export", "minari", str(recorded_log), "--dataset-id", "scps/test/rt-v0"]) == 0
+    if data_format == "hdf5":
+        pytest.importorskip("h5py")
+    assert main(["export", "minari", str(recorded_log), "--dataset-id", "scps/test/rt-v0",
+                 "--data-format", data_format]) == 0
     assert "3 episodes" in capsys.readouterr().out
     dataset = minari.load_dataset("scps/test/rt-v0")
     raw, columns = read_columns(recorded_log)
@@ -65,16 +69,16 @@ def test_a_log_round_trips_through_minari_exactly(recorded_log: Path,
         infos = episode.infos
         assert set(infos) == {"q_values", "probs_base", "probs_filtered", "probs_shaped",
                               "violation", "cost", "beta", "kl", "branch", "action_mask",
-                              "has_decision", *(f"costs/{name}" for name in terms)}
+                              "has_decision", *(f"cost_{name}" for name in terms)}
         for name in ("q_values", "probs_base", "probs_filtered", "probs_shaped", "violation",
                      "cost", "beta", "kl", "branch"):
             assert np.array_equal(infos[name][:t], column(name)), name
             assert np.isnan(infos[name][t]).all() if name != "branch" else infos[name][t] == -1
-        assert sorted(k for k in infos if k.startswith("costs/")) == \
-            sorted(f"costs/{name}" for name in terms) and len(terms) >= 8
+        assert sorted(k for k in infos if k.startswith("cost_")) == \
+            sorted(f"cost_{name}" for name in terms) and len(terms) >= 8
         for name in terms:
-            assert np.array_equal(infos[f"costs/{name}"][:t], column(name)), name
-            assert np.isnan(infos[f"costs/{name}"][t]).all()
+            assert np.array_equal(infos[f"cost_{name}"][:t], column(name)), name
+            assert np.isnan(infos[f"cost_{name}"][t]).all()
         mask = shape(np.full((t, 5), 0.2), cost=column("cost"), violation=column("violation"),
                      method="filter", filter=True).permissible
         assert np.array_equal(infos["action_mask"], np.concatenate([mask, np.zeros((1, 5), bool)]))
@@ -133,3 +137,20 @@ def test_the_docs_offline_training_example_runs(recorded_log: Path) -> None:
     scope: dict[str, object] = {}
     exec(compile(code.group(1), "docs/minari.md", "exec"), scope)  # noqa: S102
     assert scope["reward"] is not None and isinstance(scope["terminated"], bool)
+
+
+def test_an_agent_without_q_values_exports_nan_q_values(tiny_ppo: Path, short_env: Path,
+                                                        tmp_path: Path) -> None:
+    from record.runner.config import RunConfig, Task
+    from record.runner.run import record_task
+
+    log = tmp_path / "ppo.mcap"
+    record_task(Task(RunConfig(env=str(short_env), model=tiny_ppo, episodes=2), 0, log))
+    assert main(["export", "minari", str(log), "--dataset-id", "scps/test/ppo-v0"]) == 0
+    _, columns = read_columns(log)
+    episodes = list(minari.load_dataset("scps/test/ppo-v0").iterate_episodes())
+    assert columns["q_values"].shape[1] == 0 and len(episodes) == 2
+    probs = np.concatenate([e.infos["probs_base"][:-1] for e in episodes])
+    assert np.array_equal(probs, columns["probs_base"])
+    assert all(np.isnan(e.infos["q_values"]).all() and e.infos["q_values"].shape == (len(e) + 1, 5)
+               for e in episodes)

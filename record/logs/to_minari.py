@@ -13,7 +13,7 @@ One Minari episode per logged episode, built from the log alone through
 * ``infos``, T+1 entries aligned with the observations (Minari's convention; entry t describes
   the decision taken at observation t, the final entry has none): ``q_values``, ``probs_base``,
   ``probs_filtered``, ``probs_shaped``, ``violation``, ``cost`` (T+1, 5) float64; ``beta``,
-  ``kl`` (T+1,) float64; ``branch`` (T+1,) integers (``scps.Branch`` codes); ``costs/<term>``
+  ``kl`` (T+1,) float64; ``branch`` (T+1,) integers (``scps.Branch`` codes); ``cost_<term>``
   every active term's (T+1, 5) per-action values, by term name; ``action_mask`` (T+1, 5) bool,
   the permissible set the supervisor's filter takes from the logged violations (all True with
   the filter off); ``has_decision`` (T+1,) bool. The final entry is NaN / -1 / False, and
@@ -39,9 +39,9 @@ from scps.errors import ScpsError
 ACTION_INFOS = ("q_values", "probs_base", "probs_filtered", "probs_shaped", "violation", "cost")
 #: per-step float info fields
 STEP_INFOS = ("beta", "kl")
-#: info key of each term's per-action values: ``costs/<term name>`` (flat: Minari 0.5's arrow
-#: format does not read nested info dicts back)
-COST_PREFIX = "costs/"
+#: info key of each term's per-action values: ``cost_<term name>``, flat because Minari 0.5's
+#: arrow format does not read nested info dicts back and its hdf5 format splits keys at "/"
+COST_PREFIX = "cost_"
 #: data formats Minari stores (hdf5 needs h5py)
 DATA_FORMATS = ("arrow", "hdf5")
 
