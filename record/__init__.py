@@ -8,6 +8,8 @@ The Python API for your own loop (imported lazily, so ``import record.runner.con
 * :class:`SupervisedPolicy` — an agent behind a ``scps.Supervisor``: ``act(obs, env)``.
 * :class:`SupervisedEnv` — ``action_masks()`` and ``info["scps"]`` (Gymnasium wrapper).
 * :class:`LogRecorder` — log any loop to an SCPS log (Gymnasium wrapper).
+* :class:`BatchHighwayVectorEnv` / :class:`BatchHighwayVecEnv` — N highway environments in one
+  batch simulator, as a Gymnasium ``VectorEnv`` / an SB3 ``VecEnv`` (docs/vector-envs.md).
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ _EXPORTS = {
     "SupervisedPolicy": "record.runner.supervised",
     "SupervisedEnv": "record.runner.wrappers",
     "LogRecorder": "record.runner.wrappers",
+    "BatchHighwayVectorEnv": "record.sim.vector",
+    "BatchHighwayVecEnv": "record.sim.vecenv",
 }
 
 __all__ = sorted(_EXPORTS)
