@@ -86,3 +86,26 @@ def test_n_batched_environments_train_as_n_highway_env_environments(
     logs = {sim: (path.parent / "train_log.csv").read_text() for sim, path in runs.items()}
     assert logs["batch"] == logs["highway-env"] and logs["batch"].count("\n") > 4
     assert _weights(runs["batch"]) == _weights(runs["highway-env"]) == _weights(subproc)
+
+
+def test_scps_train_n_envs_runs_the_batch_vecenv(tmp_path: Path, short_env: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    from stable_baselines3 import DQN
+
+    from record.sim import vecenv
+    from scps.cli import main
+
+    sizes: list[int] = []
+    real = vecenv.BatchHighwayVecEnv.__init__
+
+    def spy(self: Any, num_envs: int = 1, **kwargs: Any) -> None:
+        sizes.append(num_envs)
+        real(self, num_envs, **kwargs)
+
+    monkeypatch.setattr(vecenv.BatchHighwayVecEnv, "__init__", spy)
+    out = tmp_path / "four"
+    assert main(["train", "--out", str(out), "--env", str(short_env), "--n-envs", "4",
+                 "--timesteps", "48", "--learning-starts", "16", "--checkpoint-every", "24"]) == 0
+    assert sizes == [4]
+    model = DQN.load(out / "model.zip", device="cpu")
+    assert model.num_timesteps == 48 and model.n_envs == 4 and model.gradient_steps == 4
