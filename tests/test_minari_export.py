@@ -154,3 +154,30 @@ def test_an_agent_without_q_values_exports_nan_q_values(tiny_ppo: Path, short_en
     assert np.array_equal(probs, columns["probs_base"])
     assert all(np.isnan(e.infos["q_values"]).all() and e.infos["q_values"].shape == (len(e) + 1, 5)
                for e in episodes)
+
+
+def test_several_logs_make_one_dataset_of_one_environment(recorded_log: Path, tiny_model: Path,
+                                                          short_env: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    from record.runner.config import RunConfig, Task
+    from record.runner.run import record_task
+
+    same_env, other_env = tmp_path / "same.mcap", tmp_path / "other.mcap"
+    record_task(Task(RunConfig(env=str(short_env), model=tiny_model, episodes=2), 1, same_env))
+    other = tmp_path / "six_lanes.json"
+    other.write_text(json.dumps({**json.loads(short_env.read_text()), "lanes_count": 6}))
+    record_task(Task(RunConfig(env=str(other), model=tiny_model, episodes=1), 0, other_env))
+    assert main(["export", "minari", str(recorded_log), str(same_env),
+                 "--dataset-id", "scps/test/two-v0"]) == 0
+    dataset = minari.load_dataset("scps/test/two-v0")
+    _, first = read_columns(recorded_log)
+    _, second = read_columns(same_env)
+    actions = np.concatenate([e.actions for e in dataset.iterate_episodes()])
+    assert dataset.total_episodes == 5
+    assert np.array_equal(actions, np.concatenate([first["action"], second["action"]]))
+    capsys.readouterr()
+    assert main(["export", "minari", str(recorded_log), str(other_env),
+                 "--dataset-id", "scps/test/mixed-v0"]) == 2
+    err = capsys.readouterr().err
+    assert "a Minari dataset has one environment" in err and err.count("\n") == 1
+    assert "scps/test/mixed-v0" not in minari.list_local_datasets()
