@@ -181,3 +181,21 @@ def test_several_logs_make_one_dataset_of_one_environment(recorded_log: Path, ti
     err = capsys.readouterr().err
     assert "a Minari dataset has one environment" in err and err.count("\n") == 1
     assert "scps/test/mixed-v0" not in minari.list_local_datasets()
+
+
+def test_a_dataset_that_fails_while_written_is_removed(recorded_log: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from minari.dataset._storages.arrow_storage import ArrowStorage
+    from minari.storage import get_dataset_path
+
+    from record.logs.to_minari import export_minari
+
+    def disk_full(self: object, episodes: object) -> None:
+        raise OSError("No space left on device")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(ArrowStorage, "update_episodes", disk_full)
+        with pytest.raises(OSError, match="No space left"):
+            export_minari([recorded_log], "scps/test/full-v0")
+    assert not Path(get_dataset_path("scps/test/full-v0")).exists()
+    assert export_minari([recorded_log], "scps/test/full-v0").total_episodes == 3

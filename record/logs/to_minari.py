@@ -228,7 +228,8 @@ def export_minari(paths: list[Path], dataset_id: str, *, data_format: str = "arr
                   author: str | None = None, description: str | None = None) -> Any:
     """Write the logs' finished episodes as the Minari dataset ``dataset_id``.
 
-    Everything is read and checked before Minari writes anything.
+    Everything is read and checked before Minari writes anything; a dataset that fails while
+    being written is removed.
 
     Returns:
         The ``minari.MinariDataset``.
@@ -241,16 +242,29 @@ def export_minari(paths: list[Path], dataset_id: str, *, data_format: str = "arr
         import minari
     except ImportError:
         raise ExportError("the Minari export needs minari: pip install 'scps[minari]'") from None
+    import importlib.util
+    import shutil
+
+    from minari.storage import get_dataset_path
+
     if data_format not in DATA_FORMATS:
         raise ExportError(f"data format must be one of {', '.join(DATA_FORMATS)}, got {data_format!r}")
+    if data_format == "hdf5" and importlib.util.find_spec("h5py") is None:
+        raise ExportError("Minari's hdf5 format needs h5py: pip install h5py (or --data-format arrow)")
     env_id, config, episodes = read_episodes(paths)
     finals = final_observations(env_id, config, episodes)
     buffers = [episode_buffer(e, f, i) for i, (e, f) in enumerate(zip(episodes, finals, strict=True))]
+    target = Path(get_dataset_path(dataset_id))
+    existed = target.exists()
     try:
         return minari.create_dataset_from_buffers(
             dataset_id, buffers, env=_spec_carrier(env_spec(env_id, config)),
             algorithm_name="SCPS-supervised agent (scps record)", author=author,
             description=description or f"{len(buffers)} SCPS-logged episodes of {env_id}",
             data_format=data_format)
-    except (ValueError, ImportError) as err:
-        raise ExportError(f"Minari refused dataset {dataset_id!r}: {err}") from None
+    except BaseException as err:
+        if not existed:  # no half-written dataset that looks like one
+            shutil.rmtree(target, ignore_errors=True)
+        if isinstance(err, ValueError | ImportError):
+            raise ExportError(f"Minari refused dataset {dataset_id!r}: {err}") from None
+        raise
