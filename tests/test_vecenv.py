@@ -111,3 +111,35 @@ def test_refusals_name_the_reason() -> None:
     env.reset()
     with pytest.raises(ValueError, match=r"actions must be 2 integers in \[0, 5\)"):
         env.step(np.array([0, 7]))
+
+
+def test_stateful_norms_keep_each_episodes_state_as_supervised_env_does() -> None:
+    """With norms that remember (scps/examples/stateful.toml), every environment's episode state
+    equals SupervisedEnv's after every step, autoresets included, and so do the masks."""
+    import highway_env  # noqa: F401
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from scps.resources import shipped_path
+
+    supervisor = Supervisor(shipped_path("scps", "examples", "stateful.toml"))
+    assert supervisor.stateful_names
+    n = 2
+    ref = DummyVecEnv([lambda: SupervisedEnv(gym.make("highway-fast-v0", config=CONFIG), supervisor)
+                       for _ in range(n)])
+    ours = BatchHighwayVecEnv(n, config=CONFIG, supervisor=supervisor)
+    ref.seed(5)
+    ours.seed(5)
+    ref.reset()
+    ours.reset()
+    rng = np.random.default_rng(2)
+    dones = 0
+    for step in range(8):
+        states = [s.columns() for s in ref.get_attr("state")]
+        for name, values in ours.state.columns().items():
+            for i in range(n):
+                assert np.array_equal(values[i], states[i][name][0]), (step, name, i)
+        assert np.array_equal(np.stack(ref.env_method("action_masks")), ours.action_masks())
+        actions = rng.integers(5, size=n)
+        dones += int(np.asarray(ref.step(actions)[2]).sum())
+        ours.step(actions)
+    assert dones >= 1 and len(states[0]) >= 3

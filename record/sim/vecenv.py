@@ -10,7 +10,9 @@ generator). ``tests/test_vecenv.py`` checks it.
 
 With a supervisor, ``env_method("action_masks")`` returns each environment's permissible set in
 its current state, as :class:`record.runner.wrappers.SupervisedEnv` gives it, which is what
-sb3-contrib's MaskablePPO asks for; the B states are assessed in one batched call.
+sb3-contrib's MaskablePPO asks for; the B states are assessed in one batched call. A profile
+with stateful terms keeps each episode's state, as SupervisedEnv does: started afresh at every
+reset (autoresets included), advanced with the executed action from the state assessed.
 (highway-env's reset info also has a random ``action``, see :mod:`record.sim.vector`; it is left
 out of ``reset_infos`` here.)
 """
@@ -82,6 +84,9 @@ class BatchHighwayVecEnv(VecEnv):
         self._actions = np.zeros(num_envs, dtype=np.int64)
         self._masks: np.ndarray | None = None
         self._was_reset = False
+        #: the N episodes' states of the supervisor's stateful terms (None: it has none)
+        self.state: Any = None
+        self._dt_s = 1.0 / float(self.config["policy_frequency"])
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> np.ndarray:
@@ -95,6 +100,8 @@ class BatchHighwayVecEnv(VecEnv):
         self.reset_infos = self._infos(np.arange(self.num_envs))
         self._masks = None
         self._was_reset = True
+        if self.supervisor is not None and self.supervisor.stateful_names:
+            self.state = self.supervisor.initial_state(self.num_envs, dt_s=self._dt_s)
         return self.rows.sim.observe()
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -112,6 +119,9 @@ class BatchHighwayVecEnv(VecEnv):
         info carries ``terminal_observation``, as DummyVecEnv does."""
         if not self._was_reset:
             raise ResetNeeded("Cannot call step() before calling reset()")
+        if self.state is not None:  # advanced with the executed actions from the states assessed
+            self.state = self.supervisor.advance(self.state, batch_scenes(self.rows.sim),
+                                                 self._actions.astype(np.int64))
         obs, reward, terminated, truncated, _ = self.rows.sim.step(self._actions.astype(np.int64))
         dones = terminated | truncated
         infos = self._infos(np.arange(self.num_envs), self._actions)
@@ -125,6 +135,9 @@ class BatchHighwayVecEnv(VecEnv):
             obs = self.rows.sim.observe()
             for row, info in zip(ended, self._infos(ended), strict=True):
                 self.reset_infos[row] = info
+            if self.state is not None:
+                self.state = self.state.replace_rows(
+                    ended, self.supervisor.initial_state(len(ended), dt_s=self._dt_s))
         self._masks = None
         return obs, reward.astype(np.float32), dones, infos
 
@@ -152,7 +165,8 @@ class BatchHighwayVecEnv(VecEnv):
         if self._masks is None:
             n = self.action_space.n  # type: ignore[attr-defined]
             uniform = np.full((self.num_envs, n), 1.0 / n)
-            decision = self.supervisor.decide_batch(batch_scenes(self.rows.sim), probs=uniform)
+            decision = self.supervisor.decide_batch(batch_scenes(self.rows.sim), probs=uniform,
+                                                    state=self.state)
             self._masks = np.asarray(decision.permissible, dtype=bool)
         return self._masks
 
