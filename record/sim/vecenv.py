@@ -119,8 +119,10 @@ class BatchHighwayVecEnv(VecEnv):
         info carries ``terminal_observation``, as DummyVecEnv does."""
         if not self._was_reset:
             raise ResetNeeded("Cannot call step() before calling reset()")
-        if self.state is not None:  # advanced with the executed actions from the states assessed
-            self.state = self.supervisor.advance(self.state, batch_scenes(self.rows.sim),
+        supervisor = self.supervisor
+        if self.state is not None and supervisor is not None:
+            # advanced with the executed actions from the states assessed
+            self.state = supervisor.advance(self.state, batch_scenes(self.rows.sim),
                                                  self._actions.astype(np.int64))
         obs, reward, terminated, truncated, _ = self.rows.sim.step(self._actions.astype(np.int64))
         dones = terminated | truncated
@@ -135,9 +137,9 @@ class BatchHighwayVecEnv(VecEnv):
             obs = self.rows.sim.observe()
             for row, info in zip(ended, self._infos(ended), strict=True):
                 self.reset_infos[row] = info
-            if self.state is not None:
+            if self.state is not None and supervisor is not None:
                 self.state = self.state.replace_rows(
-                    ended, self.supervisor.initial_state(len(ended), dt_s=self._dt_s))
+                    ended, supervisor.initial_state(len(ended), dt_s=self._dt_s))
         self._masks = None
         return obs, reward.astype(np.float32), dones, infos
 
