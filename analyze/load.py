@@ -40,7 +40,6 @@ dataset instead of logs, so both give identical frames.
 from __future__ import annotations
 
 import functools
-import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -50,14 +49,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from record.logs import metadata as run_metadata
 from record.logs.logfile import LogError
 from record.logs.logread import RawLog, completeness_note, find_logs, read_log
 from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS, SCENE_COLUMNS, Kind, fields_of
 from record.runner.config import ConfigKey
+from record.sim.envs import NAMED_ENVS
 from record.sim.scenes import ego_lanes
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, NORM_NAMES, custom_term_names
 from scps.errors import ScpsError
-from scps.profiles import Profile, parse_profile
+from scps.profiles import Profile, load_profile, profile_to_toml, shipped_profiles
 
 RULE_NAMES: tuple[str, ...] = CONSTRAINT_NAMES + NORM_NAMES
 #: methods whose behaviour does not depend on the norms (filter: on the constraints only)
@@ -81,9 +82,6 @@ def is_ablation(method: str, filter_column: bool) -> bool:
     """Whether a configuration is a no-filter ablation (Table 5): a method that filters, run
     without the filter."""
     return not filter_column and method not in UNFILTERED_METHODS
-#: metadata keys every log must carry
-REQUIRED_METADATA = ("method", "filter", "delta", "beta", "profile", "profile_toml", "env",
-                     "env_config", "experiment")
 #: log scalar column -> step frame column (the field table's ``frame`` names)
 STEP_SCALARS: dict[str, str] = {f.name: f.frame or f.name for f in fields_of(Kind.STEP)
                                 if f.frame is not None}
@@ -119,6 +117,9 @@ class RunInfo:
         key: its configuration, typed (:class:`record.runner.config.ConfigKey`).
         profile: the recorded profile (``key.profile`` is its name).
         experiment, base_seed, model_sha256, dt_s, planned_episodes: as recorded.
+        env_sha256, profile_sha256: the environment configuration's and the profile's content
+            digests (:class:`record.logs.metadata.RunMetadata`); "" where not known (a results
+            dataset stores the names :func:`content_labels` gave).
     """
 
     path: Path
@@ -129,6 +130,8 @@ class RunInfo:
     model_sha256: str
     dt_s: float
     planned_episodes: int
+    env_sha256: str = ""
+    profile_sha256: str = ""
 
     @property
     def method(self) -> str:
@@ -161,44 +164,60 @@ class RunInfo:
 
     @classmethod
     def from_metadata(cls, path: Path, metadata: dict[str, str]) -> RunInfo:
-        """Parse and check the metadata of the log at ``path``.
+        """Parse and check the metadata of the log at ``path`` (:func:`record.logs.metadata.parse`).
 
         Raises:
-            LogError: a required key is missing or malformed.
+            LogError: a required key is missing, malformed or contradicts another.
         """
-        missing = [key for key in REQUIRED_METADATA if key not in metadata]
-        if missing:
-            raise LogError(f"{path}: SCPS log metadata lacks {', '.join(missing)}")
-        try:
-            env_config = json.loads(metadata["env_config"])
-            key = ConfigKey.of(
-                env=metadata["env"], method=metadata["method"], profile=metadata["profile"],
-                filter=bool(json.loads(metadata["filter"])), delta=float(metadata["delta"]),
-                beta=float(metadata["beta"]),
-                temperature=float(metadata.get("temperature", "1.0")),
-                sample=metadata.get("action_selection", "argmax") == "sample")
-            return cls(path=path, key=key,
-                       profile=_parse_profile(metadata["profile_toml"], f"{path} (profile_toml)"),
-                       experiment=int(metadata["experiment"]),
-                       base_seed=int(metadata.get("base_seed", "0")),
-                       model_sha256=metadata.get("model_sha256", ""),
-                       dt_s=1.0 / float(env_config.get("policy_frequency", 1)),
-                       planned_episodes=int(metadata.get("episodes", "0")))
-        except (ValueError, TypeError, AttributeError) as err:
-            raise LogError(f"{path}: malformed SCPS log metadata ({err})") from None
+        meta = run_metadata.parse(metadata, path)
+        return cls(path=path, key=meta.key, profile=meta.profile, experiment=meta.experiment,
+                   base_seed=meta.config.base_seed, model_sha256=meta.model_sha256,
+                   dt_s=meta.dt_s, planned_episodes=meta.config.episodes,
+                   env_sha256=meta.env_sha256, profile_sha256=meta.profile_sha256)
 
 
-@functools.lru_cache(maxsize=64)
-def _cached_profile(text: str) -> Profile:
-    return parse_profile(text)
+@functools.lru_cache(maxsize=1)
+def _canonical_sha256() -> tuple[dict[str, str], dict[str, str]]:
+    """Content digests of the named environments and of the shipped profiles, by name."""
+    envs = {name: run_metadata.content_sha256(run_metadata.ENV_CONFIG.encode(config))
+            for name, config in NAMED_ENVS.items()}
+    profiles = {name: run_metadata.content_sha256(profile_to_toml(load_profile(name)))
+                for name in shipped_profiles()}
+    return envs, profiles
 
 
-def _parse_profile(text: str, source: str) -> Profile:
-    """The profile of a log's ``profile_toml`` (parsed once per distinct text)."""
-    try:
-        return _cached_profile(text)
-    except ScpsError:
-        return parse_profile(text, source)  # raises again, naming the file
+def content_labels(infos: Sequence[RunInfo]) -> list[RunInfo]:
+    """The runs with environment and profile names that identify their content.
+
+    A run keeps its environment's (profile's) name when its content is the named environment's
+    (the shipped profile's) or, for another name, when every run of that name has the same
+    content; otherwise the name becomes ``<name>@<sha8>`` (the first 8 hex digits of the
+    content's sha256), in the key, the ``env`` / ``profile`` columns and the profile itself. So
+    runs that simulate or cost differently are never pooled under one configuration, and a
+    copy of a shipped profile with other thresholds never stands for the shipped one. A run
+    without digests (from a results dataset) keeps its names.
+    """
+    named_envs, shipped = _canonical_sha256()
+    env_digests: dict[str, set[str]] = {}
+    profile_digests: dict[str, set[str]] = {}
+    for info in infos:
+        env_digests.setdefault(info.key.env, set()).add(info.env_sha256)
+        profile_digests.setdefault(info.key.profile, set()).add(info.profile_sha256)
+
+    def label(name: str, digest: str, canonical: dict[str, str],
+              seen: dict[str, set[str]]) -> str:
+        if not digest:
+            return name
+        same = digest == canonical[name] if name in canonical else len(seen[name] - {""}) == 1
+        return name if same else f"{name}@{digest[:8]}"
+
+    out = []
+    for info in infos:
+        env = label(info.key.env, info.env_sha256, named_envs, env_digests)
+        profile = label(info.key.profile, info.profile_sha256, shipped, profile_digests)
+        out.append(replace(info, key=replace(info.key, env=env, profile=profile),
+                           profile=replace(info.profile, name=profile)))
+    return out
 
 
 @dataclass(frozen=True)
@@ -558,6 +577,8 @@ def assemble(loaded: Sequence[LoadedRun], plan: RecostPlan, notes: Sequence[str]
     Raises:
         ScpsError: two runs of the same configuration and experiment.
     """
+    loaded = [replace(item, info=info)
+              for item, info in zip(loaded, content_labels([i.info for i in loaded]), strict=True)]
     ids = config_ids([item.info for item in loaded])
     profiles = {item.info.profile.name: item.info.profile for item in loaded}
     profiles.update({p.name: p for p in (*plan.stand_ins, *filter(None, [plan.every_run]))})

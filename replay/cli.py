@@ -170,7 +170,7 @@ def _load(args: argparse.Namespace) -> _Inputs:
 
     episodes = selection.parse_episodes(args.episodes)
     contents, columns = read_columns(args.log)
-    logged = reshape.logged_settings(contents.metadata)
+    logged = reshape.logged_settings(contents.metadata, args.log)
     settings = reshape.override_settings(
         logged, method=args.method, delta=_number("delta", args.delta),
         beta=_number("beta", args.beta), filter=args.filter, profile=args.profile,

@@ -19,17 +19,18 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from record.logs.logread import run_config
-from record.sim.scenes import history, logged_dt_s, recost
+from record.logs import metadata as run_metadata
+from record.sim.scenes import history, recost
 from scps.costs import CONSTRAINT_NAMES, NORM_NAMES, profile_terms
 from scps.errors import FieldError, ScpsError
 from scps.history import SEPARATOR
-from scps.profiles import Profile, load_profile, parse_profile
+from scps.profiles import Profile, load_profile
 from scps.shaping import METHODS, ShapeResult, shape
 from scps.supervisor import softmax
 
@@ -87,23 +88,22 @@ class StepCosts:
     states: dict[str, FloatArray] = field(default_factory=dict)
 
 
-def logged_settings(metadata: Mapping[str, str]) -> ReplaySettings:
+def logged_settings(metadata: Mapping[str, str], source: str | Path = "the log") -> ReplaySettings:
     """The settings a log was recorded with (its ``scps.run`` metadata).
 
+    Args:
+        metadata: the record as read.
+        source: the log, for messages.
+
     Raises:
-        ScpsError: the metadata lacks a key or holds an invalid profile.
+        LogError: the metadata lacks a key or holds a bad or contradictory value
+            (:func:`record.logs.metadata.parse`).
     """
-    config = run_config(metadata)
-    try:
-        profile = parse_profile(metadata["profile_toml"], source="log metadata 'profile_toml'")
-        env_config = config.get("env_config", {})
-        return ReplaySettings(method=str(config["method"]), delta=float(config["delta"]),
-                              beta=float(config["beta"]), filter=bool(config["filter"]),
-                              profile=profile, temperature=float(config["temperature"]),
-                              dt_s=logged_dt_s(env_config if isinstance(env_config, dict)
-                                               else {}))
-    except KeyError as err:
-        raise ScpsError(f"the log's metadata lacks {err.args[0]!r}") from None
+    meta = run_metadata.parse(metadata, source)
+    config = meta.config
+    return ReplaySettings(method=config.method, delta=float(config.delta),
+                          beta=float(config.beta), filter=config.filter, profile=meta.profile,
+                          temperature=float(config.temperature), dt_s=meta.dt_s)
 
 
 def _positive(name: str, value: float) -> float:
@@ -155,6 +155,12 @@ def logged_costs(columns: Mapping[str, np.ndarray], profile: Profile | None = No
         profile: the log's own profile; its custom terms' columns are included by name
             (nothing is imported or run).
     """
+    custom = () if profile is None else (*profile.custom_constraints, *profile.custom_norms)
+    missing = [name for name in ("violation", "cost", *CONSTRAINT_NAMES, *NORM_NAMES,
+                                 *(t.name for t in custom)) if name not in columns]
+    if missing:
+        raise ScpsError(f"the log lacks the cost column(s) {', '.join(missing)} of its own "
+                        "profile (a damaged log, or metadata that does not match its steps)")
     constraints = {name: columns[name] for name in CONSTRAINT_NAMES if columns[name].shape[1]}
     norms = {name: columns[name] for name in NORM_NAMES}
     if profile is not None:

@@ -13,7 +13,6 @@ copy a log's messages under new metadata without re-encoding them (fast, for big
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,7 @@ from record.logs.logfile import EpisodeRecord, LogWriter
 from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS
 from record.sim.scenes import ego_lanes, scenes_from_columns
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, CostBreakdown, evaluate, front_ttc_s
-from scps.profiles import Profile, load_profile, profile_to_toml
+from scps.profiles import Profile, load_profile
 
 VEHICLE_LENGTH_M = 5.0
 LANE_WIDTH_M = 4.0
@@ -39,7 +38,8 @@ def run_metadata(*, method: str = "unsupervised", profile: str = "cautious",
                  delta: float = 0.1, beta: float = 0.1, filter: bool = True,
                  base_seed: int = 239, temperature: float = 1.0, sample: bool = False,
                  env_config: Mapping[str, Any] | None = None) -> dict[str, str]:
-    """The ``scps.run`` metadata of one synthetic (configuration, experiment).
+    """The ``scps.run`` metadata of one synthetic (configuration, experiment), written by the
+    recorder's own writer (:func:`record.logs.metadata.write`).
 
     Args:
         method, profile, delta, beta, filter, base_seed, temperature, sample, episodes: the
@@ -50,29 +50,24 @@ def run_metadata(*, method: str = "unsupervised", profile: str = "cautious",
         env_config: highway-env overrides (default: those of the named environment).
 
     Returns:
-        str -> str metadata with the keys the recorder writes (``schema_version`` is added by
-        :class:`record.logs.logfile.LogWriter`).
+        str -> str metadata with every key the recorder writes (a synthetic model digest, no
+        package versions, git commit ``synthetic``).
     """
+    from record.logs import metadata
     from record.runner.config import RunConfig
     from record.sim.envs import resolve_env
+    from scps.costs import describe_terms
 
     config = RunConfig(env=env, method=method, profile=profile, delta=delta, beta=beta,
                        filter=filter, model=Path("synthetic.zip"), episodes=episodes,
                        base_seed=base_seed, temperature=temperature, sample=sample)
     env_overrides = dict(env_config) if env_config is not None else resolve_env(env)[1]
     prof = load_profile(profile)
-    return {
-        "config": config.to_json(), "method": method, "filter": json.dumps(filter),
-        "delta": repr(float(delta)), "beta": repr(float(beta)), "profile": prof.name,
-        "profile_toml": profile_to_toml(prof), "env": Path(env).stem,
-        "env_config": json.dumps(env_overrides, sort_keys=True), "model_path": "synthetic.zip",
-        "model_sha256": SYNTHETIC_MODEL_SHA256, "base_seed": str(base_seed),
-        "experiment": str(experiment), "episodes": str(episodes),
-        "seed_scheme": "(base_seed * 10 + experiment) * 1000 + episode",
-        "temperature": repr(float(temperature)),
-        "action_selection": "sample" if sample else "argmax",
-        "package_versions": "{}", "git_commit": "synthetic",
-    }
+    return metadata.write(metadata.RunMetadata(
+        config=config, profile=prof, terms=describe_terms(prof), env=Path(env).stem,
+        env_config=env_overrides, model_path="synthetic.zip",
+        model_sha256=SYNTHETIC_MODEL_SHA256, agent="DQN", experiment=experiment,
+        package_versions={}, git_commit="synthetic"))
 
 
 def _per_step(value: npt.ArrayLike, steps: int, dtype: Any = np.float64) -> np.ndarray:

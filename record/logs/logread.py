@@ -30,7 +30,6 @@ as this one added the road view, without older readers refusing its logs).
 
 from __future__ import annotations
 
-import json
 import os
 import struct
 import threading
@@ -677,30 +676,20 @@ def episode_records(path: str | Path) -> list[EpisodeRecord]:
             for e, columns in zip(contents.episodes, contents.episode_columns(), strict=True)]
 
 
-def run_config(metadata: Mapping[str, str]) -> dict[str, Any]:
-    """The configuration part of ``scps.run`` metadata, with JSON-encoded values decoded."""
-    out: dict[str, Any] = {}
-    for key, value in metadata.items():
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
-def logged_terms(metadata: Mapping[str, str]) -> list[dict[str, Any]]:
+def logged_terms(metadata: Mapping[str, str], source: str | Path = "the log"
+                 ) -> list[dict[str, Any]]:
     """Every term a log was recorded with: name, kind, function, builtin, weight, params.
 
-    From the ``terms`` metadata; a log written before that key existed gets the same list derived
-    from its ``profile_toml`` (built-ins only, as custom terms did not exist). Imports nothing.
-    """
-    if "terms" in metadata:
-        terms: list[dict[str, Any]] = json.loads(metadata["terms"])
-        return terms
-    from scps.costs import describe_terms
-    from scps.profiles import parse_profile
+    From the ``terms`` metadata, checked against its profile (:func:`record.logs.metadata.parse`;
+    a log written before that key existed gets the list derived from its ``profile_toml``, by
+    :func:`record.logs.metadata.upgrade`). Imports nothing.
 
-    return describe_terms(parse_profile(metadata["profile_toml"], "scps.run profile_toml"))
+    Raises:
+        LogError: the metadata is missing, malformed or contradicts itself.
+    """
+    from record.logs import metadata as run_metadata
+
+    return run_metadata.parse(metadata, source).terms
 
 
 def find_logs(paths: Sequence[str | Path]) -> list[Path]:

@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from record.logs.logread import read_columns, run_config
-from record.sim.scenes import history, logged_dt_s, scenes_from_columns
+from record.logs import metadata as run_metadata
+from record.logs.logread import read_columns
+from record.sim.scenes import history, scenes_from_columns
 from scps.costs import evaluate_terms, front_ttc_s, profile_terms
 from scps.errors import ScpsError
-from scps.profiles import Profile, parse_profile
+from scps.profiles import Profile
 from scps.shaping import shape
 
 _EXACT_TOL = 0.0  # costs are 0/1 sums: they must match exactly
@@ -90,22 +91,20 @@ def verify_log(path: str | Path, profile: Profile | None = None) -> VerifyReport
         ScpsError: ``profile`` differs from the logged one.
     """
     contents, columns = read_columns(path)
+    meta = run_metadata.parse(contents.metadata, path)
     report = VerifyReport(Path(path), steps=len(columns.get("step", ())),
                           episodes=len(contents.episodes),
-                          planned_episodes=int(contents.metadata.get("episodes", "0") or 0),
+                          planned_episodes=meta.config.episodes,
                           truncated=contents.truncated, note=contents.completeness_note())
     if not report.steps:
         return report
-    meta = run_config(contents.metadata)
-    logged = parse_profile(contents.metadata["profile_toml"], source=f"{path} (scps.run)")
+    config = meta.config
     scenes = scenes_from_columns(columns)  # built once: costs and TTC
-    trusted = _trusted_profile(logged, profile, path)
+    trusted = _trusted_profile(meta.profile, profile, path)
     terms = profile_terms(trusted)
     states: dict[str, np.ndarray] = {}
     if any(term.stateful is not None for term in terms):
-        env_config = meta.get("env_config", {})
-        rerun = history(columns, trusted, logged_dt_s(env_config if isinstance(env_config, dict)
-                                                      else {}))
+        rerun = history(columns, trusted, meta.dt_s)
         costs, states = rerun.costs, rerun.states
     else:
         costs = evaluate_terms(scenes, trusted, terms)
@@ -121,12 +120,12 @@ def verify_log(path: str | Path, profile: Profile | None = None) -> VerifyReport
     report.compare("ttc_front", columns["ttc_front"], front_ttc_s(scenes),
                    _EXACT_TOL, *where)
     out = shape(columns["probs_base"], cost=columns["cost"], violation=columns["violation"],
-                method=meta["method"], delta=float(meta["delta"]), beta=float(meta["beta"]),
-                filter=bool(meta["filter"]))
+                method=config.method, delta=float(config.delta), beta=float(config.beta),
+                filter=config.filter)
     report.compare("probs_filtered", columns["probs_filtered"], out.filtered, _PROB_TOL, *where)
     report.compare("probs_shaped", columns["probs_shaped"], out.probs, _PROB_TOL, *where)
     report.compare("branch", columns["branch"], out.branch, _EXACT_TOL, *where)
-    if meta["action_selection"] == "argmax":
+    if not config.sample:
         report.compare("action", columns["action"], np.argmax(out.probs, axis=1), _EXACT_TOL,
                        *where)
     return report

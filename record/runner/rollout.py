@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from record.logs.logfile import EpisodeRecord
+from record.logs.metadata import policy_period_s
 from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS
 from record.runner.config import RunConfig, Task, episode_seed
 from record.runner.supervised import SupervisedPolicy, policy_dt_s
@@ -240,7 +241,7 @@ def simulate_batch(sim: Any, jobs: Sequence[tuple[Task, int]], policy_for: Calla
     Yields:
         One :class:`EpisodeRecord` per job, in the order of ``jobs``.
     """
-    dt_s = 1.0 / float(sim.config["policy_frequency"])
+    dt_s = policy_period_s(sim.config)
     queue = iter(enumerate(jobs))
     rows: list[tuple[int, EpisodeSteps] | None] = [None] * sim.batch
     finished: dict[int, EpisodeRecord] = {}

@@ -22,6 +22,7 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
+from record.logs import metadata
 from record.logs.logfile import EpisodeRecord, LogError, LogWriter, partial_path
 from record.logs.logread import read_log
 from record.runner.config import RunConfig, Task
@@ -29,7 +30,7 @@ from record.sim.envs import fast_sim_installed, resolve_env
 from scps.costs import describe_terms
 from scps.errors import FieldError, ScpsError
 from scps.outputs import check_unclaimed, refuse_inputs
-from scps.profiles import Profile, load_profile, profile_to_toml
+from scps.profiles import Profile, load_profile
 
 _PACKAGES = ("numpy", "scipy", "torch", "stable-baselines3", "highway-env", "gymnasium", "mcap",
              "protobuf")
@@ -80,7 +81,7 @@ def run_metadata(task: Task, model_sha256: str) -> dict[str, str]:
 
 def metadata_record(config: RunConfig, experiment: int, model_sha256: str, *, profile: Profile,
                     env_name: str, env_config: dict[str, Any], agent: str) -> dict[str, str]:
-    """The ``scps.run`` metadata record (all values strings) of a recording.
+    """The ``scps.run`` metadata record of a recording (:func:`record.logs.metadata.write`).
 
     Args:
         config: the configuration (its ``profile`` and ``env`` fields are only names here).
@@ -91,50 +92,27 @@ def metadata_record(config: RunConfig, experiment: int, model_sha256: str, *, pr
         env_config: the highway-env configuration (overrides, or a live env's full config).
         agent: the agent's algorithm (``DQN``, ``PPO``, ..., ``function``).
     """
-    return {
-        "config": config.to_json(),
-        "method": config.method,
-        "filter": json.dumps(config.filter),
-        "delta": repr(config.delta),
-        "beta": repr(config.beta),
-        "profile": profile.name,
-        "profile_toml": profile_to_toml(profile),
-        "terms": json.dumps(describe_terms(profile)),
-        "env": env_name,
-        "env_config": json.dumps(env_config, sort_keys=True, default=str),
-        "model_path": config.agent_name(),
-        "model_sha256": model_sha256,
-        "agent": agent,
-        "base_seed": str(config.base_seed),
-        "experiment": str(experiment),
-        "episodes": str(config.episodes),
-        "seed_scheme": "(base_seed * 10 + experiment) * 1000 + episode",
-        "temperature": repr(config.temperature),
-        "action_selection": "sample" if config.sample else "argmax",
-        "package_versions": json.dumps(package_versions(), sort_keys=True),
-        "git_commit": git_commit(),
-    }
+    return metadata.write(metadata.RunMetadata(
+        config=config, profile=profile, terms=describe_terms(profile), env=env_name,
+        env_config=json.loads(json.dumps(env_config, default=str)),
+        model_path=config.agent_name(), model_sha256=model_sha256, agent=agent,
+        experiment=experiment, package_versions=package_versions(), git_commit=git_commit()))
 
 
 # ------------------------------------------------------------------------------ resume
-def configuration_differences(metadata: dict[str, str], task: Task,
+def configuration_differences(recorded: metadata.RunMetadata, task: Task,
                               model_sha256: str) -> list[str]:
     """What differs between the configuration a log records and ``task``'s, one
     ``"<field> <recorded> (wanted <value>)"`` per field (the model by content, not by path);
     empty when the log records ``task``."""
-    try:
-        recorded = json.loads(metadata.get("config", ""))
-    except json.JSONDecodeError:
-        recorded = None
-    if not isinstance(recorded, dict):
-        return ["config (unreadable in the log)"]
+    logged = json.loads(recorded.config.to_json())
     wanted = json.loads(task.config.to_json())
-    recorded.pop("model", None)
+    logged.pop("model", None)
     wanted.pop("model", None)
-    recorded["experiment"], wanted["experiment"] = metadata.get("experiment"), str(task.experiment)
-    recorded["model_sha256"], wanted["model_sha256"] = metadata.get("model_sha256"), model_sha256
-    return [f"{key} {recorded.get(key)!r} (wanted {wanted.get(key)!r})"
-            for key in sorted(set(recorded) | set(wanted)) if recorded.get(key) != wanted.get(key)]
+    logged["experiment"], wanted["experiment"] = recorded.experiment, task.experiment
+    logged["model_sha256"], wanted["model_sha256"] = recorded.model_sha256, model_sha256
+    return [f"{key} {logged.get(key)!r} (wanted {wanted.get(key)!r})"
+            for key in sorted(set(logged) | set(wanted)) if logged.get(key) != wanted.get(key)]
 
 
 def task_status(task: Task, model_sha256: str) -> str:
@@ -152,10 +130,11 @@ def task_status(task: Task, model_sha256: str) -> str:
         return "todo"
     try:
         contents = read_log(task.path)
+        recorded = metadata.parse(contents.metadata, task.path)
     except LogError as err:
         raise ScpsError(f"output {task.path} exists and is not a usable SCPS log ({err}); "
                         "refusing to overwrite it") from None
-    differences = configuration_differences(contents.metadata, task, model_sha256)
+    differences = configuration_differences(recorded, task, model_sha256)
     if differences:
         raise ScpsError(f"output {task.path} holds another configuration "
                         f"({'; '.join(differences)}); choose another output or remove it")
@@ -437,8 +416,7 @@ def run_tasks(tasks: Sequence[Task], *, workers: int = 1, progress: bool = True,
 def _record_one(summary: TaskSummary, model_sha256: str, results: Iterable[EpisodeRecord],
                 bar: Any) -> None:
     task = summary.task
-    _, env_config = resolve_env(task.config.env)
-    summary.dt_s = 1.0 / float(env_config.get("policy_frequency", 1))
+    summary.dt_s = metadata.policy_period_s(resolve_env(task.config.env)[1])
     iterator = iter(results)
     with LogWriter(task.path, run_metadata(task, model_sha256), dt_s=summary.dt_s) as log:
         for _ in range(task.config.episodes):

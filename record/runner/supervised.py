@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from record.logs.metadata import policy_period_s
 from record.agents.policy import FunctionAgent, QPolicy, load_agent
 from record.sim.scenes import scene_from_env
 from scps.history import EpisodeState
@@ -26,7 +27,7 @@ from scps.supervisor import Decision, Supervisor
 
 def policy_dt_s(env: Any) -> float:
     """Seconds per policy step of a highway-env environment."""
-    return 1.0 / float(env.unwrapped.config["policy_frequency"])
+    return policy_period_s(env.unwrapped.config)
 
 
 def as_agent(agent: Any, *, output: str = "q_values") -> QPolicy | FunctionAgent:

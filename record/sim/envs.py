@@ -73,29 +73,93 @@ def resolve_env(spec: str) -> tuple[str, dict[str, Any]]:
 #: the highway-env keys the recorder depends on: key -> (kind, minimum, maximum)
 CHECKED_KEYS: dict[str, tuple[str, float, float]] = {
     "lanes_count": ("int", 1, 20),
-    "vehicles_count": ("int", 0, 500),
+    "vehicles_count": ("int", 1, 500),  # other vehicles (0: the batch simulator needs traffic)
     "duration": ("number", 1e-3, 3600),  # s; 1 h of simulated driving at most
     "simulation_frequency": ("int", 1, 1000),  # Hz
     "policy_frequency": ("int", 1, 100),  # Hz, and at most simulation_frequency
     "collision_reward": ("number", -1e6, 1e6),
     "high_speed_reward": ("number", -1e6, 1e6),
     "right_lane_reward": ("number", -1e6, 1e6),
+    "lane_change_reward": ("number", -1e6, 1e6),
+    "controlled_vehicles": ("int", 1, 1),  # the recorder drives one ego
+    "ego_spacing": ("number", 1e-3, 100),
+    "vehicles_density": ("number", 1e-3, 100),
+    "scaling": ("number", 1e-3, 1e3),
+    "screen_width": ("int", 1, 10000),
+    "screen_height": ("int", 1, 10000),
 }
+#: boolean keys, and the value a key must have where only one works
+BOOLEAN_KEYS = ("show_trajectories", "render_agent", "real_time_rendering",
+                "neighbour_vehicles_connected_lanes", "normalize_reward", "offroad_terminal")
+#: the traffic models of highway-env's ``other_vehicles_type`` (the batch simulator: IDMVehicle)
+VEHICLE_TYPES = tuple(f"highway_env.vehicle.behavior.{name}" for name in
+                      ("IDMVehicle", "LinearVehicle", "AggressiveVehicle", "DefensiveVehicle"))
+#: the features of highway-env's Kinematics observation
+_KINEMATICS_FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy", "heading", "cos_h", "sin_h",
+                                        "long_off", "lat_off", "ang_off")
+#: the options of the Kinematics observation: option -> check of its value
+_KINEMATICS_OPTIONS: dict[str, Any] = {
+    "type": lambda v: v == "Kinematics",
+    "vehicles_count": lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 100,
+    "features": lambda v: isinstance(v, list) and 1 <= len(v) <= 20 and all(
+        f in _KINEMATICS_FEATURES for f in v),
+    "absolute": lambda v: isinstance(v, bool), "normalize": lambda v: isinstance(v, bool),
+    "clip": lambda v: isinstance(v, bool), "see_behind": lambda v: isinstance(v, bool),
+    "observe_intentions": lambda v: isinstance(v, bool),
+    "include_obstacles": lambda v: isinstance(v, bool),
+    "order": lambda v: v in ("sorted", "shuffled"),
+    "features_range": lambda v: isinstance(v, dict) and all(
+        k in _KINEMATICS_FEATURES and isinstance(r, list) and len(r) == 2
+        and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+                for x in r) and r[0] < r[1] for k, r in v.items()),
+}
+#: every key of highway-env's ``highway-fast-v0`` configuration (tests/test_envs.py checks this
+#: list against highway-env's own ``default_config()``, which is not imported here)
+ENV_KEYS = ("observation", "action", "simulation_frequency", "policy_frequency",
+            "other_vehicles_type", "screen_width", "screen_height", "centering_position",
+            "scaling", "show_trajectories", "render_agent", "offscreen_rendering",
+            "manual_control", "real_time_rendering", "neighbour_vehicles_connected_lanes",
+            "lanes_count", "vehicles_count", "controlled_vehicles", "initial_lane_id",
+            "duration", "ego_spacing", "vehicles_density", "collision_reward",
+            "right_lane_reward", "high_speed_reward", "lane_change_reward",
+            "reward_speed_range", "normalize_reward", "offroad_terminal")
 #: nesting depth allowed in an override value (highway-env's own configs nest 2-3 levels)
 MAX_DEPTH = 16
 
 
-def check_env_config(config: dict[str, Any], *, source: str = "environment") -> None:
-    """Validate the keys of a highway-env configuration that the recorder depends on.
+def check_env_config(config: dict[str, Any], *, source: str = "environment",
+                     full: bool = True) -> None:
+    """Validate a highway-env configuration so that both simulators run it or refuse it.
 
-    Every key of :data:`CHECKED_KEYS` must have its type (an integer, or a finite number; a
-    boolean or a string is neither) and lie in its range; ``policy_frequency`` must not exceed
-    ``simulation_frequency``; ``reward_speed_range`` is two finite numbers, low < high; no value
-    nests deeper than :data:`MAX_DEPTH`. Other keys go to highway-env as given.
+    Every key must be one of :data:`ENV_KEYS`. Every key of :data:`CHECKED_KEYS` must have its
+    type (an integer, or a finite number; a boolean or a string is neither) and lie in its range;
+    ``policy_frequency`` must not exceed ``simulation_frequency``; ``reward_speed_range`` is
+    two finite numbers, low < high; the :data:`BOOLEAN_KEYS` are booleans;
+    ``initial_lane_id`` is null or a lane; ``other_vehicles_type`` one of
+    :data:`VEHICLE_TYPES`; the observation is a Kinematics one (what the recorder logs and its
+    agents take) with valid options; the action is ``{"type": "DiscreteMetaAction"}``;
+    ``manual_control`` is off; no value nests deeper than :data:`MAX_DEPTH`. The batch
+    simulator reproduces a subset of these (``record.sim.batchsim.unsupported_reason``):
+    ``--sim auto`` runs the others in highway-env, ``--sim batch`` refuses them in one line.
+
+    Args:
+        config: the configuration.
+        source: what it is, for the message.
+        full: every check; False checks only what a reader of a log's ``env_config`` depends
+            on (the numbers of :data:`CHECKED_KEYS` and the nesting), as a live env's full
+            configuration may hold any other value (``record.runner.wrappers.LogRecorder``).
 
     Raises:
         EnvSpecError: one message naming ``source``, the key and the bad value.
     """
+    if full:
+        unknown = sorted(k for k in config if k not in ENV_KEYS)
+        if unknown:
+            raise EnvSpecError(f"{source}: unknown key {unknown[0]!r}; the valid keys are "
+                               f"{', '.join(sorted(ENV_KEYS))}")
+    for key, nested in config.items():
+        if _depth(nested) > MAX_DEPTH:
+            raise EnvSpecError(f"{source}: key {key!r} nests deeper than {MAX_DEPTH} levels")
     for key, (kind, low, high) in CHECKED_KEYS.items():
         if key not in config:
             continue
@@ -103,7 +167,7 @@ def check_env_config(config: dict[str, Any], *, source: str = "environment") -> 
         wanted = "an integer" if kind == "int" else "a finite number"
         ok_type = isinstance(value, int) if kind == "int" else isinstance(value, int | float)
         if isinstance(value, bool) or not ok_type or not math.isfinite(value):
-            raise EnvSpecError(f"{source}: key {key!r} must be {wanted}, got {value!r}")
+            raise EnvSpecError(f"{source}: key {key!r} must be {wanted}, got {value!r:.80}")
         if not low <= value <= high:
             raise EnvSpecError(f"{source}: key {key!r} must be in [{low:g}, {high:g}], "
                                f"got {value!r}")
@@ -116,10 +180,48 @@ def check_env_config(config: dict[str, Any], *, source: str = "environment") -> 
             and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
                     for v in speeds) and speeds[0] < speeds[1]):
         raise EnvSpecError(f"{source}: key 'reward_speed_range' must be [low, high] with "
-                           f"finite low < high, got {speeds!r}")
-    for key, value in config.items():
-        if _depth(value) > MAX_DEPTH:
-            raise EnvSpecError(f"{source}: key {key!r} nests deeper than {MAX_DEPTH} levels")
+                           f"finite low < high, got {speeds!r:.80}")
+    if full:
+        _check_other_keys(config, source)
+
+
+def _check_other_keys(config: dict[str, Any], source: str) -> None:
+    """The keys that are not numbers in a range (see :func:`check_env_config`)."""
+    def bad(key: str, wanted: str) -> EnvSpecError:
+        return EnvSpecError(f"{source}: key {key!r} must be {wanted}, got {config[key]!r:.80}")
+
+    for key in BOOLEAN_KEYS:
+        if key in config and not isinstance(config[key], bool):
+            raise bad(key, "true or false")
+    if config.get("manual_control", False) is not False:
+        raise bad("manual_control", "false (the recorder drives the ego)")
+    if config.get("offscreen_rendering") not in (None, True, False):
+        raise bad("offscreen_rendering", "null, true or false")
+    lane = config.get("initial_lane_id")
+    lanes = config.get("lanes_count", IN_DISTRIBUTION["lanes_count"])
+    if lane is not None and not (isinstance(lane, int) and not isinstance(lane, bool)
+                                 and 0 <= lane < lanes):
+        raise bad("initial_lane_id", f"null or a lane in 0..{lanes - 1}")
+    if config.get("other_vehicles_type", VEHICLE_TYPES[0]) not in VEHICLE_TYPES:
+        raise bad("other_vehicles_type", f"one of {', '.join(VEHICLE_TYPES)}")
+    centering = config.get("centering_position", [0.3, 0.5])
+    if not (isinstance(centering, list) and len(centering) == 2 and all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in centering)):
+        raise bad("centering_position", "[x, y], two finite numbers")
+    if config.get("action", {"type": "DiscreteMetaAction"}) != {"type": "DiscreteMetaAction"}:
+        raise bad("action", '{"type": "DiscreteMetaAction"} (the five meta-actions)')
+    observation = config.get("observation", {"type": "Kinematics"})
+    if not isinstance(observation, dict) or observation.get("type") != "Kinematics":
+        raise bad("observation", 'a Kinematics observation, {"type": "Kinematics", ...}')
+    for option, value in observation.items():
+        check = _KINEMATICS_OPTIONS.get(option)
+        if check is None:
+            raise EnvSpecError(f"{source}: key 'observation' has unknown option {option!r}; "
+                               f"the valid ones are {', '.join(sorted(_KINEMATICS_OPTIONS))}")
+        if not check(value):
+            raise EnvSpecError(f"{source}: key 'observation' option {option!r} cannot be "
+                               f"{value!r:.80}")
 
 
 def _depth(value: Any, limit: int = MAX_DEPTH + 1) -> int:

@@ -196,7 +196,7 @@ def recost(columns: Mapping[str, np.ndarray], profile: Any, dt_s: float | None =
         columns: log step columns (see :func:`scenes_from_columns`; with stateful terms also
             ``step`` and ``action``), whole episodes in logged order.
         profile: a :class:`scps.profiles.Profile`.
-        dt_s: the log's policy period [s] (:func:`logged_dt_s`).
+        dt_s: the log's policy period [s] (``record.logs.metadata.RunMetadata.dt_s``).
 
     Returns:
         A :class:`scps.costs.CostBreakdown` with (N, 5) arrays.
@@ -234,12 +234,6 @@ def history(columns: Mapping[str, np.ndarray], profile: Any, dt_s: float | None)
                         f"{int(step[bad])} after step {int(step[bad - 1]) if bad else '-'}")
     return evaluate_history(scenes_from_columns(columns), profile, profile_terms(profile),
                             starts=starts, actions=np.asarray(columns["action"]), dt_s=dt_s)
-
-
-def logged_dt_s(env_config: Mapping[str, Any]) -> float:
-    """The policy period [s] of a logged environment configuration (``1 / policy_frequency``,
-    highway-env's default 1 Hz when unset)."""
-    return 1.0 / float(env_config.get("policy_frequency", 1))
 
 
 def ego_lanes(columns: Mapping[str, np.ndarray]) -> np.ndarray:
