@@ -348,15 +348,19 @@ def web_url(sink: Sink) -> str:
 def save(path: Path, blueprint: rrb.Blueprint, log: LogFn, application_id: str = APP_ID) -> None:
     """Log a recording to an .rrd file, under a temporary name renamed when complete
     (:func:`scps.outputs.atomic_output`): an interrupted replay leaves no complete-looking file."""
-    with atomic_output(path) as partial:
-        rec = new_recording(application_id)
-        rec.save(partial)
-        rec.send_blueprint(blueprint, make_active=True, make_default=True)
-        try:
-            log(rec)
-            rec.flush()
-        finally:
-            rec.disconnect()
+    try:
+        with atomic_output(path) as partial:
+            rec = new_recording(application_id)
+            rec.save(partial)
+            rec.send_blueprint(blueprint, make_active=True, make_default=True)
+            try:
+                log(rec)
+                rec.flush()
+            finally:
+                rec.disconnect()
+    except RuntimeError as err:  # Rerun's file writer reports a failed write (a full disk) so
+        raise ScpsError(f"cannot write {path}: {err} (is the disk full?); nothing was "
+                        "saved") from None
 
 
 def stream(url: str, blueprint: rrb.Blueprint, log: LogFn, timeout_s: float,

@@ -113,7 +113,7 @@ def test_rerecording_names_the_fields_that_differ(tiny_model: Path, short_env: P
     with pytest.raises(ScpsError, match=r"episodes 3 \(wanted 5\); method 'adaptive' "
                                         r"\(wanted 'fixed'\)\)"):
         run_tasks([Task(config.with_(episodes=5, method="fixed"), 0, out)], progress=False)
-    with pytest.raises(ScpsError, match=r"experiment '0' \(wanted '1'\)"):
+    with pytest.raises(ScpsError, match=r"experiment 0 \(wanted 1\)"):
         run_tasks([Task(config, 1, out)], progress=False)
 
 

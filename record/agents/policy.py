@@ -244,8 +244,14 @@ class FunctionAgent:
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """The function's output for one observation, checked: (K,) finite float64."""
         try:
-            out = np.asarray(self.function(obs), dtype=np.float64)
-        except (TypeError, ValueError) as err:
+            raw = self.function(obs)
+        except (Exception, SystemExit) as err:  # the user's code may raise (or exit) anything
+            what = (f"called sys.exit({err.code!r})" if isinstance(err, SystemExit)
+                    else f"raised {type(err).__name__}: {err}")
+            raise ScpsError(f"policy {self.name} {what}"[:500]) from None
+        try:
+            out = np.asarray(raw, dtype=np.float64)
+        except (TypeError, ValueError, OverflowError) as err:
             raise ScpsError(f"policy {self.name}: its output is not an array of numbers: {err}") \
                 from None
         if out.shape != (self.n_actions,) or not np.isfinite(out).all():
@@ -292,7 +298,7 @@ def load_function(spec: str, output: str = "q_values") -> FunctionAgent:
         raise FieldError("policy_output", f"must be one of {', '.join(OUTPUTS)}, got {output!r}")
     try:
         module = importlib.import_module(module_name)
-    except Exception as err:  # the user's module may raise anything while importing
+    except (Exception, SystemExit) as err:  # the user's module may raise anything importing
         raise FieldError("policy", f"{spec}: cannot import {module_name!r}: "
                          f"{type(err).__name__}: {err}") from None
     function: Any = module

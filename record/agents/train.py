@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -50,6 +51,12 @@ FULL_TRAINING_TIME = "1 h 34 min for 100,000 timesteps with --n-envs 1 on 2 shar
 LOG_FIELDS = ("timestep", "episode", "return", "length", "crashed")
 #: the file in ``--out`` a training run holds locked while it runs (removed when it ends)
 LOCK_NAME = ".scps-train.lock"
+
+
+#: the largest training seed: numpy and SB3 seed with 32-bit unsigned integers
+MAX_TRAIN_SEED = 2**32 - 1
+#: the most torch threads training uses: four per core
+MAX_TORCH_THREADS = 4 * (os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)
@@ -85,6 +92,12 @@ class TrainConfig:
         for name in ("timesteps", "n_envs", "checkpoint_every", "torch_threads"):
             if getattr(self, name) <= 0:
                 raise FieldError(name, f"must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.seed <= MAX_TRAIN_SEED:
+            raise FieldError("seed", f"must be in 0..{MAX_TRAIN_SEED} (numpy's seed range), "
+                             f"got {self.seed}")
+        if self.torch_threads > MAX_TORCH_THREADS:
+            raise FieldError("torch_threads", f"must be in 1..{MAX_TORCH_THREADS} (four per "
+                             f"core), got {self.torch_threads}")
 
     def check_output(self) -> None:
         """Refuse an ``out`` that holds a model or a checkpoint, unless ``resume`` continues

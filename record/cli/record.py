@@ -67,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
     from record.sim.envs import fast_sim_enabled
     from scps.errors import ScpsError
 
+    if args.policy and args.model != RunConfig.model:
+        raise ScpsError("--model and --policy both name the agent; give one of them")
     base = RunConfig(env=args.env, method=args.method, profile=args.profile, delta=args.delta,
                      beta=args.beta, filter=not args.no_filter, model=args.model,
                      episodes=args.episodes, base_seed=args.seed, temperature=args.temperature,
