@@ -50,10 +50,36 @@ FILES: dict[str, str] = {
     "not_a_model.zip": "not a zip",
     "aggressive.json": json.dumps(
         {"other_vehicles_type": "highway_env.vehicle.behavior.AggressiveVehicle"}),
+    # issue #24 item 11: names and values both simulators run, or both refuse
+    "typo.json": json.dumps({"lanes_cont": 3}),
+    "vehicles0.json": json.dumps({"vehicles_count": 0}),
+    "controlled0.json": json.dumps({"controlled_vehicles": 0}),
+    "density_str.json": json.dumps({"vehicles_density": "x"}),
+    "lane99.json": json.dumps({"initial_lane_id": 99}),
+    "vehicle_type.json": json.dumps({"other_vehicles_type": "highway_env.vehicle.behavior.Nope"}),
+    "grayscale.json": json.dumps({"observation": {
+        "type": "GrayscaleObservation", "observation_shape": [128, 64], "stack_size": 4,
+        "weights": [0.2989, 0.5870, 0.1140]}}),
+    "kinematics_option.json": json.dumps({"observation": {"type": "Kinematics", "colour": 1}}),
+    "action.json": json.dumps({"action": {"type": "ContinuousAction"}}),
+    "manual.json": json.dumps({"manual_control": True}),
+    # issue #24 item 12: a policy function that raises or exits
+    "bad_policies.py": "import sys\n\n"
+                       "def raises_runtime(obs):\n    raise RuntimeError('boom')\n\n"
+                       "def raises_key(obs):\n    return {}['q']\n\n"
+                       "def exits(obs):\n    sys.exit(0)\n",
+    "exits_on_import.py": "import sys\nsys.exit(0)\n",
 }
 
 RECORD = ["record", "--model", "{model}", "--env", "{env}", "--workers", "1", "--no-progress",
           "--episodes", "1", "--out", "out.mcap"]
+
+
+def _policy(*changes: str) -> list[str]:
+    """RECORD without --model, with ``changes`` (a --policy names the agent)."""
+    argv = _record(*changes)
+    at = argv.index("--model")
+    return argv[:at] + argv[at + 2:]
 
 
 def _record(*changes: str) -> list[str]:
@@ -87,6 +113,30 @@ CASES: list[tuple[list[str], str]] = [
     (_record("--env", "broken.json"), "is not valid JSON"),
     (_record("--env", "missing.json"), "does not exist"),
     (_record("--env", "highway"), "unknown environment"),
+    (_record("--env", "typo.json"), "unknown key 'lanes_cont'; the valid keys are action, "
+     "centering_position, collision_reward, controlled_vehicles, duration, ego_spacing"),
+    (_record("--env", "vehicles0.json"), "'vehicles_count' must be in [1, 500], got 0"),
+    (_record("--env", "controlled0.json"), "'controlled_vehicles' must be in [1, 1], got 0"),
+    (_record("--env", "density_str.json"), "'vehicles_density' must be a finite number"),
+    (_record("--env", "lane99.json"), "'initial_lane_id' must be null or a lane in 0..3"),
+    (_record("--env", "vehicle_type.json"), "'other_vehicles_type' must be one of"),
+    (_record("--env", "grayscale.json"), "'observation' must be a Kinematics observation"),
+    (_record("--env", "kinematics_option.json"), "'observation' has unknown option 'colour'"),
+    (_record("--env", "action.json"), "'action' must be {\"type\": \"DiscreteMetaAction\"}"),
+    (_record("--env", "manual.json"), "'manual_control' must be false"),
+    (_record("--env", "vehicles0.json", "--sim", "highway-env"), "'vehicles_count' must be in"),
+    (_record("--env", "lane99.json", "--sim", "highway-env"), "'initial_lane_id' must be null"),
+    (["train", "--env", "typo.json", "--out", "t"], "unknown key 'lanes_cont'"),
+    (["train", "--env", "grayscale.json", "--out", "t"], "'observation' must be a Kinematics"),
+    # policy functions and agents
+    (_policy("--policy", "bad_policies:raises_runtime"),
+     "policy bad_policies:raises_runtime raised RuntimeError: boom"),
+    (_policy("--policy", "bad_policies:raises_key"),
+     "policy bad_policies:raises_key raised KeyError: 'q'"),
+    (_policy("--policy", "bad_policies:exits"), "policy bad_policies:exits called sys.exit(0)"),
+    (_policy("--policy", "exits_on_import:f"), "cannot import 'exits_on_import': SystemExit: 0"),
+    (["train", "--seed", "-1", "--out", "t"], "--seed must be in 0..4294967295"),
+    (["train", "--torch-threads", "100000", "--out", "t"], "--torch-threads must be in 1.."),
     # seeds, workers and the other numbers
     (_record("--seed", "-1"), "--seed must be an integer >= 0, got -1"),
     (_record("--seed", str(2 ** 62)), "above the maximum 9223372036854775807 (2^63 - 1): use a --seed"),
@@ -105,8 +155,9 @@ CASES: list[tuple[list[str], str]] = [
      "--sim batch cannot simulate environment 'aggressive.json': other_vehicles_type must be"),
     (_record("--backend", "ray", "--sim", "batch"),
      "--sim batch is not available with --backend ray (Ray runs highway-env)"),
-    (_record("--policy", "nocolon"), "--policy must be package.module:function, got 'nocolon'"),
-    (_record("--policy", "json:no_such"), "--policy json:no_such: 'json' has no callable"),
+    (_policy("--policy", "nocolon"), "--policy must be package.module:function, got 'nocolon'"),
+    (_record("--policy", "bad_policies:exits"), "--model and --policy both name the agent"),
+    (_policy("--policy", "json:no_such"), "--policy json:no_such: 'json' has no callable"),
     # profiles
     (_record("--profile", "missing.toml"), "cannot read profile"),
     (_record("--profile", "deep.toml"), "nested too deeply"),
@@ -158,6 +209,8 @@ def workspace(tmp_path: Path, recorded_log: Path, monkeypatch: pytest.MonkeyPatc
         (tmp_path / name).write_text(text, encoding="utf-8", errors="surrogateescape")
     shutil.copy(recorded_log, tmp_path / "log.mcap")
     monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr("sys.dont_write_bytecode", True)  # importing bad_policies writes nothing
     return {"model": str(tiny_model), "env": str(short_env), "log": "log.mcap"}
 
 

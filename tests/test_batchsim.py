@@ -126,6 +126,15 @@ def test_other_frequencies_and_truncation_identical() -> None:
     assert counts["steps"] >= 6  # truncated at 2 s = 6 steps unless crashed
 
 
+def test_roads_with_fewer_vehicles_than_observed_rows_identical() -> None:
+    """One to three other vehicles (the observation's missing rows are zeros, as highway-env
+    pads them); this crashed the batch simulator before (#24 item 11)."""
+    for count in (1, 3):
+        config = {**IN_DISTRIBUTION, "vehicles_count": count, "duration": 6}
+        counts = compare_episodes("highway-fast-v0", config, [51, 52], random_actions([51, 52]))
+        assert counts["steps"] >= 6
+
+
 def test_batch_rows_are_independent_and_deterministic() -> None:
     config = {**IN_DISTRIBUTION, "vehicles_count": 10}
     runs = []

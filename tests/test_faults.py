@@ -103,6 +103,19 @@ def test_full_disk_during_replay(recorded_log: Path, tmp_path: Path) -> None:
     assert _files(tmp_path) == before
 
 
+def test_full_disk_during_replay_save(recorded_log: Path, tmp_path: Path) -> None:
+    """Rerun's file writer fails on a full disk: one error line (after Rerun's own log lines),
+    exit 2, no .rrd (#24 item 12)."""
+    shutil.copy(recorded_log, tmp_path / "log.mcap")
+    before = _files(tmp_path)
+    result = _scps_limited(2000, "replay", "log.mcap", "--save", "out.rrd", cwd=tmp_path)
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr, result.stderr
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("scps replay: error: cannot write out.rrd") and "disk full" in last
+    assert _files(tmp_path) == before
+
+
 def test_full_disk_during_record(recorded_log: Path, tiny_model: Path, short_env: Path,
                                  tmp_path: Path) -> None:
     """The log stops where the disk filled: no final file, a ``.partial`` that reads as the

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from synthetic_logs import episode_record, run_metadata, write_log
 
 from record.logs import metadata
 from record.logs.logfile import LogError
@@ -17,7 +18,6 @@ from record.logs.logread import logged_terms, read_log
 from record.sim.envs import IN_DISTRIBUTION, ZERO_SHOT
 from scps.costs import describe_terms
 from scps.profiles import load_profile, profile_to_toml
-from tests.synthetic_logs import episode_record, run_metadata, write_log
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "in-distribution_adaptive_cautious_3ep.mcap"
 
@@ -251,3 +251,57 @@ def test_flips_in_a_torn_logs_metadata_never_give_other_labels(tmp_path: Path) -
         assert metadata.write(meta) == written
         outcomes["same"] += 1
     assert outcomes["refused"] > 200, outcomes
+
+
+CUSTOM_TOML = profile_to_toml(load_profile("cautious")) + (
+    '\n[norms.custom.KeepLeft]\nfunction = "nowhere:keep_left"\nweight = 1.0\n')
+
+
+def _lying_logs(folder: Path) -> dict[str, Path]:
+    """Complete logs (valid CRCs, valid digest) whose metadata lies, by case."""
+    from scps.profiles import parse_profile
+
+    record = run_metadata(method="adaptive")
+    custom = parse_profile(CUSTOM_TOML)
+    lies = {
+        "policy_frequency0": {"env_config": json.dumps({**IN_DISTRIBUTION, "policy_frequency": 0})},
+        "deep_env": {"env_config": '{"a":' * 5000 + "1" + "}" * 5000},
+        "bogus_method": {"method": "bogus"},
+        "huge_experiment": {"experiment": "9" * 400},
+        "zero_shot_name": {"env": "zero-shot"},
+        "custom_term": {"profile_toml": CUSTOM_TOML, "terms": json.dumps(describe_terms(custom))},
+    }
+    paths = {}
+    for name, changes in lies.items():
+        path = write_log(folder / f"{name}.mcap", run_metadata(method="adaptive"),
+                         [episode_record(0, ["IDLE", "FASTER"])])
+        data = path.read_bytes()
+        # rewrite the file with the lying record: the writer itself writes it, so CRCs are valid
+        from record.logs.logfile import LogWriter
+        from record.logs.logread import episode_records
+
+        records = episode_records(path)
+        path.unlink()
+        with LogWriter(path, _resealed(record, **changes)) as log:
+            for item in records:
+                log.write_episode(item)
+            log.mark_complete()
+        assert path.read_bytes() != data
+        paths[name] = path
+    return paths
+
+
+def test_commands_refuse_lying_metadata_in_one_line(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """analyze, verify and replay on complete logs with valid CRCs whose metadata lies: one
+    error line, exit 2, never a traceback or a wrong label (#24 items 9 and 12)."""
+    from scps.cli import main
+
+    for name, path in _lying_logs(tmp_path).items():
+        for command in (["analyze", str(path)], ["verify", str(path)], ["replay", str(path)]):
+            code = main(command)
+            captured = capsys.readouterr()
+            lines = captured.err.strip().splitlines()
+            assert code == 2, (name, command, captured)
+            assert len(lines) == 1 and "error:" in lines[0], (name, command, captured.err)
+            assert "Traceback" not in captured.err + captured.out

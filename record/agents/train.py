@@ -88,7 +88,8 @@ class TrainConfig:
     learning_starts: int = DQN_HYPERPARAMETERS["learning_starts"]
 
     def validate(self) -> None:
-        """Raise :class:`~scps.errors.FieldError` naming the first bad field."""
+        """Raise :class:`~scps.errors.FieldError` naming the first bad field (an
+        :class:`~record.sim.envs.EnvSpecError` for a bad environment)."""
         for name in ("timesteps", "n_envs", "checkpoint_every", "torch_threads"):
             if getattr(self, name) <= 0:
                 raise FieldError(name, f"must be > 0, got {getattr(self, name)}")
@@ -98,6 +99,9 @@ class TrainConfig:
         if self.torch_threads > MAX_TORCH_THREADS:
             raise FieldError("torch_threads", f"must be in 1..{MAX_TORCH_THREADS} (four per "
                              f"core), got {self.torch_threads}")
+        from record.sim.envs import resolve_env
+
+        resolve_env(self.env)  # a bad environment fails before any output exists
 
     def check_output(self) -> None:
         """Refuse an ``out`` that holds a model or a checkpoint, unless ``resume`` continues

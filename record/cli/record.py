@@ -26,7 +26,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--delta", type=float, default=d.delta, help=f"KL budget of adaptive ({d.delta})")
     add("--beta", type=float, default=d.beta, help=f"temperature of fixed ({d.beta})")
     add("--no-filter", action="store_true", help="no permissible-action filter (Table 5 ablation)")
-    add("--model", type=Path, default=d.model, help="SB3 zip: DQN, QR-DQN, PPO, A2C or MaskablePPO "
+    add("--model", type=Path, default=None, help="SB3 zip: DQN, QR-DQN, PPO, A2C or MaskablePPO "
         "with an MLP policy (the shipped DQN)")
     add("--policy", default=d.policy, metavar="MODULE:FUNCTION",
         help="your own policy function obs -> q_values | probs instead of --model (imports and "
@@ -67,10 +67,11 @@ def run(args: argparse.Namespace) -> int:
     from record.sim.envs import fast_sim_enabled
     from scps.errors import ScpsError
 
-    if args.policy and args.model != RunConfig.model:
+    if args.policy and args.model is not None:
         raise ScpsError("--model and --policy both name the agent; give one of them")
     base = RunConfig(env=args.env, method=args.method, profile=args.profile, delta=args.delta,
-                     beta=args.beta, filter=not args.no_filter, model=args.model,
+                     beta=args.beta, filter=not args.no_filter,
+                     model=RunConfig.model if args.model is None else args.model,
                      episodes=args.episodes, base_seed=args.seed, temperature=args.temperature,
                      sample=args.sample, policy=args.policy, policy_output=args.policy_output)
     configs = resolve_grid(args.grid, base) if args.grid else [base]

@@ -683,12 +683,13 @@ class BatchHighway:
             (dx > -2 * Vehicle.LENGTH)
         key = np.where(close, np.abs(dx), np.inf)
         order = np.argsort(key, axis=1, kind="stable")[:, :count - 1]
+        seen = 1 + order.shape[1]  # fewer rows than count when the road holds few vehicles
         present = np.take_along_axis(close, order, axis=1)
         rows = np.zeros((self.batch, count, 5))
         rows[:, 0] = np.stack([np.ones(self.batch), self.x[:, 0], self.y[:, 0], vx[:, 0], vy[:, 0]], 1)
         for column, values in enumerate((dx, dy, vx - vx[:, :1], vy - vy[:, :1]), start=1):
-            rows[:, 1:, column] = np.take_along_axis(values, order, axis=1)
-        rows[:, 1:, 0] = 1
+            rows[:, 1:seen, column] = np.take_along_axis(values, order, axis=1)
+        rows[:, 1:seen, 0] = 1
         lane_y = _WIDTH * self.lanes
         ranges = {1: (-5.0 * Vehicle.MAX_SPEED, 5.0 * Vehicle.MAX_SPEED),
                   2: (-AbstractLane.DEFAULT_WIDTH * self.lanes, lane_y),
@@ -696,7 +697,8 @@ class BatchHighway:
                   4: (-2 * Vehicle.MAX_SPEED, 2 * Vehicle.MAX_SPEED)}
         for column, (lo, hi) in ranges.items():
             rows[..., column] = np.clip(-1 + (rows[..., column] - lo) * (1 - -1) / (hi - lo), -1, 1)
-        rows[:, 1:][~present] = 0.0
+        rows[:, 1:seen][~present] = 0.0
+        rows[:, seen:] = 0.0  # highway-env pads the missing rows with zeros after normalising
         return rows.astype(np.float32)
 
 

@@ -195,7 +195,7 @@ def _check_other_keys(config: dict[str, Any], source: str) -> None:
             raise bad(key, "true or false")
     if config.get("manual_control", False) is not False:
         raise bad("manual_control", "false (the recorder drives the ego)")
-    if config.get("offscreen_rendering") not in (None, True, False):
+    if not isinstance(config.get("offscreen_rendering"), bool | None):
         raise bad("offscreen_rendering", "null, true or false")
     lane = config.get("initial_lane_id")
     lanes = config.get("lanes_count", IN_DISTRIBUTION["lanes_count"])
