@@ -55,7 +55,6 @@ from record.logs.logread import RawLog, completeness_note, find_logs, read_log
 from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS, SCENE_COLUMNS, Kind, fields_of
 from record.runner.config import ConfigKey
 from record.sim.envs import NAMED_ENVS
-from record.sim.scenes import ego_lanes
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, NORM_NAMES, custom_term_names
 from scps.errors import ScpsError
 from scps.profiles import Profile, load_profile, profile_to_toml, shipped_profiles
@@ -96,8 +95,6 @@ STEP_DTYPES: dict[str, np.dtype] = {
     **{frame: np.dtype(SCALAR_FIELDS[log]) for log, frame in STEP_SCALARS.items()},
     **DERIVED_DTYPES}
 _SCENE_NEEDED = ("scene_lanes_count",)
-#: the ego's lane: logged as ``ego_lane``; older logs derive it from these scene columns
-_EGO_LANE_SOURCES = ("ego_lane", "scene_count", "scene_ego", "scene_lane")
 #: configuration columns of every frame: categorical strings, then numbers with their dtype
 STRING_CONFIG: tuple[str, ...] = ("config", "method", "profile", "env")
 NUMERIC_CONFIG: dict[str, np.dtype] = {
@@ -297,7 +294,8 @@ def step_arrays(columns: dict[str, np.ndarray], *, per_action: bool = False,
 
     Args:
         columns: log columns of N steps (``record.logs.logread.read_columns`` layout); the ego lane
-            is ``ego_lane`` (or, in older logs, derived from the scene columns) and
+            is ``ego_lane`` (``record.logs.logread.upgrade_columns`` derives it for older
+            logs) and
             ``scene_lanes_count`` gives the lane count.
         per_action: also spread every (N, 5) per-action field into ``<field>_<ACTION>``.
         custom: the run's custom term names: their ``<name>_exec`` columns are added.
@@ -308,8 +306,7 @@ def step_arrays(columns: dict[str, np.ndarray], *, per_action: bool = False,
     out = {frame: columns[log] for log, frame in STEP_SCALARS.items()}
     steps = len(out["step"])
     rows, action = np.arange(steps), out["action"].astype(np.intp)
-    lanes = columns["ego_lane"] if "ego_lane" in columns else ego_lanes(columns)
-    out["lane"] = lanes.astype(DERIVED_DTYPES["lane"])
+    out["lane"] = columns["ego_lane"].astype(DERIVED_DTYPES["lane"])
     out["lanes_count"] = columns["scene_lanes_count"].astype(DERIVED_DTYPES["lanes_count"])
     out.update(executed_costs(columns, rows, action, custom))
     if per_action:
@@ -421,12 +418,13 @@ def _load_one(path: Path, plan: RecostPlan, per_action: bool) -> LoadedRun:
     if profiles:
         raw = read_log(path)
     custom = custom_term_names(info.profile)
-    needed = {*STEP_SCALARS, "cost", "violation", *RULE_NAMES, *custom, *_SCENE_NEEDED}
+    needed = {*STEP_SCALARS, "cost", "violation", *RULE_NAMES, *custom, *_SCENE_NEEDED,
+              "ego_lane"}
     if per_action:
         needed.update(ACTION_FIELDS)
     if profiles:
         needed.update(SCENE_COLUMNS)
-    columns = raw.columns(needed | set(_EGO_LANE_SOURCES))
+    columns = raw.columns(needed)
     if not columns:
         return LoadedRun(info, FileState.of(raw), {}, {})
     missing = sorted(needed - set(columns) - set(RULE_NAMES))

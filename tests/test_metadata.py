@@ -305,3 +305,16 @@ def test_commands_refuse_lying_metadata_in_one_line(tmp_path: Path,
             assert code == 2, (name, command, captured)
             assert len(lines) == 1 and "error:" in lines[0], (name, command, captured.err)
             assert "Traceback" not in captured.err + captured.out
+
+
+def test_columns_older_logs_lack_are_derived_in_one_place() -> None:
+    """``ego_lane`` (logged since the lane statistics) is derived from the scene columns of a
+    log without it, by the reader's upgrade_columns, identically."""
+    from record.logs.logread import read_columns, upgrade_columns
+
+    _, columns = read_columns(FIXTURE)
+    older = {k: v for k, v in columns.items() if k != "ego_lane"}
+    upgraded = upgrade_columns(dict(older), {"ego_lane", "step"})
+    assert set(upgraded) == {"ego_lane", "step"}
+    assert (upgraded["ego_lane"] == columns["ego_lane"]).all()
+    assert upgraded["ego_lane"].dtype == columns["ego_lane"].dtype

@@ -19,7 +19,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     d = RunConfig()
     add = parser.add_argument
     add("--env", default=d.env, help="in-distribution | zero-shot | FILE.json of highway-env "
-        f"overrides ({d.env})")
+        f"overrides, keys as in docs/semantics.md ({d.env})")
     add("--method", default=d.method, help="unsupervised | filter | naive | adaptive | fixed | "
         f"projection ({d.method})")
     add("--profile", default=d.profile, help=f"profile name or TOML path ({d.profile})")
@@ -27,7 +27,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--beta", type=float, default=d.beta, help=f"temperature of fixed ({d.beta})")
     add("--no-filter", action="store_true", help="no permissible-action filter (Table 5 ablation)")
     add("--model", type=Path, default=None, help="SB3 zip: DQN, QR-DQN, PPO, A2C or MaskablePPO "
-        "with an MLP policy (the shipped DQN)")
+        "with an MLP policy (the shipped DQN; not with --policy)")
     add("--policy", default=d.policy, metavar="MODULE:FUNCTION",
         help="your own policy function obs -> q_values | probs instead of --model (imports and "
         "runs that module)")

@@ -44,6 +44,7 @@ import numpy as np
 
 from record.logs import schema, view
 from record.logs.logfile import PARTIAL_SUFFIX, EpisodeRecord, LogError, decode_column
+from record.sim.scenes import ego_lanes
 from scps.errors import ScpsError
 from scps.outputs import is_temporary
 from scps.pools import thread_pool
@@ -151,6 +152,9 @@ class RawLog:
     def columns(self, names: Collection[str] | None = None) -> dict[str, np.ndarray]:
         """Step columns of all finished episodes, concatenated (the layout of ``read_columns``).
 
+        A column that logs of earlier writers lack is derived from theirs
+        (:func:`upgrade_columns`), so readers never test for it.
+
         Args:
             names: columns to return (default all). Names the log lacks are left out.
 
@@ -160,12 +164,37 @@ class RawLog:
         Raises:
             LogError: a column whose size disagrees with the episode's length.
         """
-        return _concatenate_columns(self.path, self._parts(), names)
+        wanted = None if names is None else set(names)
+        sources = set() if wanted is None else {
+            source for name, (needs, _) in DERIVED_COLUMNS.items() if name in wanted
+            for source in needs}
+        read = None if wanted is None else wanted | sources
+        return upgrade_columns(_concatenate_columns(self.path, self._parts(), read), wanted)
 
     def _parts(self) -> list[_Parts]:
         """Each finished episode's Column messages: its Episode's, then its SceneColumns'."""
         return [_Parts([*e.columns, *(scene.columns if scene is not None else ())], e.length)
                 for e, scene in zip(self.episodes, self.scene_messages(), strict=True)]
+
+
+#: step columns of the current layout that earlier writers did not log: name -> (the columns
+#: it is derived from, the derivation); every column reader gets them through upgrade_columns
+DERIVED_COLUMNS: dict[str, tuple[tuple[str, ...], Any]] = {
+    "ego_lane": (("scene_count", "scene_ego", "scene_lane"), ego_lanes),
+}
+
+
+def upgrade_columns(columns: dict[str, np.ndarray], names: Collection[str] | None = None
+                    ) -> dict[str, np.ndarray]:
+    """``columns`` in the current layout: each :data:`DERIVED_COLUMNS` entry the log lacks is
+    derived (where its sources were read), then only ``names`` are kept (default all)."""
+    for name, (needs, derive) in DERIVED_COLUMNS.items():
+        if name not in columns and (names is None or name in names) \
+                and all(source in columns for source in needs):
+            columns[name] = derive(columns)
+    if names is None:
+        return columns
+    return {name: values for name, values in columns.items() if name in names}
 
 
 def completeness_note(path: Path, finished: int, planned: int, *, truncated: bool,
