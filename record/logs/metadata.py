@@ -13,8 +13,13 @@ reads a raw key.
 :func:`upgrade` is the one place where logs of earlier writers are brought to the current
 layout (they lack the digest, ``terms``, ``agent``, ...); readers never test for a key.
 
-Adding a key is one line: a field of :class:`RunMetadata` with its :func:`key` (codec and, for
-logs written before it existed, the default :func:`upgrade` gives them).
+Adding a key is one line: a field at the end of :class:`RunMetadata` with a default (so every
+writer keeps working) and its :func:`key` (codec and, for logs written before it existed, the
+text :func:`upgrade` gives them), e.g.::
+
+    fingerprint: dict[str, Any] = field(default_factory=dict, metadata=key(JSON_OBJECT, since="{}"))
+
+:func:`write` writes it, :func:`parse` reads and types it, and docs/log-format.md documents it.
 """
 
 from __future__ import annotations
@@ -169,6 +174,7 @@ SHA256: Codec[str] = Codec(str, _sha256)
 AGENT: Codec[str] = Codec(str, _agent)
 STRING_MAP: Codec[dict[str, str]] = Codec(lambda v: json.dumps(v, sort_keys=True), _string_map)
 JSON_LIST: Codec[list[Any]] = Codec(json.dumps, _json_list)
+JSON_OBJECT: Codec[dict[str, Any]] = Codec(lambda v: json.dumps(v, sort_keys=True), _json_object)
 ENV_CONFIG: Codec[dict[str, Any]] = Codec(
     lambda v: json.dumps(v, sort_keys=True, default=str), _env_config)
 CONFIG: Codec[RunConfig] = Codec(lambda c: c.to_json(), _config)
@@ -317,12 +323,13 @@ def known_keys() -> set[str]:
 def upgrade(record: Mapping[str, str], source: str) -> dict[str, str]:
     """``record`` in the current layout: the one place that knows earlier writers.
 
-    A record with a digest was written by this version or a later one: the digest must match
-    (later keys are kept; :func:`parse` ignores them). A record without one predates the digest:
-    it may hold only keys of this version, and the keys added since get their ``since``
-    default (``terms``: derived from ``profile_toml``; ``agent``: ``DQN``; ``temperature`` and
-    ``action_selection``: from ``config``, whose own JSON then lacked ``temperature`` and
-    ``sample`` at their defaults).
+    A record with a digest was written by this version, an earlier or a later one: the digest
+    must match (keys of later writers are kept; :func:`parse` ignores them; keys added after its
+    writer get their ``since`` value). A record without one predates the digest: it may hold
+    only keys of this version, and the keys added since get their ``since`` value (``terms``:
+    derived from ``profile_toml``; ``agent``: ``DQN``; ``temperature`` and ``action_selection``:
+    from ``config``, whose own JSON then lacked ``temperature`` and ``sample`` at their
+    defaults).
 
     Raises:
         LogError: a digest that does not match, or a record without one holding keys this
@@ -337,15 +344,12 @@ def upgrade(record: Mapping[str, str], source: str) -> dict[str, str]:
         if out[DIGEST_KEY] != digest(out):
             raise LogError(f"{source}: log metadata does not match its {DIGEST_KEY} (changed "
                            "or damaged since it was written)")
-        return out
+        return _with_since(out, source)  # a key added after its writer
     unknown = sorted(set(out) - known_keys())
     if unknown:
         raise LogError(f"{source}: log metadata has no {DIGEST_KEY} and unknown key(s) "
                        f"{', '.join(map(repr, unknown[:5]))} (damaged?)")
-    for name, f in _fields():
-        since = f.metadata["since"]
-        if name not in out and since is not None:
-            out[name] = _since(name, since, out, source)
+    out = _with_since(out, source)
     if "config" in out:
         try:
             config = _json_object(out["config"])
@@ -359,6 +363,15 @@ def upgrade(record: Mapping[str, str], source: str) -> dict[str, str]:
             out.setdefault(name, repr(float(config["temperature"])) if name == "temperature"
                            else "sample" if config["sample"] is True else "argmax")
     return out
+
+
+def _with_since(record: dict[str, str], source: str) -> dict[str, str]:
+    """``record`` with every key it lacks that has a ``since`` value."""
+    for name, f in _fields():
+        since = f.metadata["since"]
+        if name not in record and since is not None:
+            record[name] = _since(name, since, record, source)
+    return record
 
 
 def _since(name: str, since: str, record: Mapping[str, str], source: str) -> str:
