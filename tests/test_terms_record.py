@@ -111,9 +111,10 @@ def test_verify_needs_the_profile_file_for_custom_terms(custom_log: tuple[Path, 
 
 
 def test_logs_from_before_terms_metadata_stay_readable() -> None:
-    contents = read_log(FIXTURE)
-    assert "terms" not in contents.metadata  # recorded before the key existed
-    terms = logged_terms(contents.metadata)
+    """A record of a writer before the ``terms`` key (and the digest): upgrade() derives it."""
+    recorded = read_log(FIXTURE).metadata
+    older = {k: v for k, v in recorded.items() if k not in ("terms", "metadata_sha256")}
+    terms = logged_terms(older)
     assert terms == describe_terms(load_profile("cautious"))
     assert [t["name"] for t in terms if t["kind"] == "norm"] == list(NORM_NAMES)
 

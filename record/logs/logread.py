@@ -121,10 +121,13 @@ class RawLog:
 
     @property
     def planned_episodes(self) -> int:
-        """Episodes its recorder planned (metadata ``episodes``; 0 if absent)."""
+        """Episodes its recorder planned (metadata ``episodes``; 0 if the metadata is not
+        usable: every command that uses it parses it and reports why)."""
+        from record.logs import metadata as run_metadata
+
         try:
-            return int(self.metadata.get("episodes", "0") or 0)
-        except ValueError:
+            return run_metadata.parse(self.metadata, self.path).config.episodes
+        except LogError:
             return 0
 
     def completeness_note(self) -> str | None:

@@ -25,6 +25,7 @@ text :func:`upgrade` gives them), e.g.::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -161,7 +162,9 @@ def _config(text: str) -> RunConfig:
     return config
 
 
+@functools.lru_cache(maxsize=64)
 def _profile(text: str) -> Profile:
+    """The profile of a ``profile_toml`` (parsed once per distinct text: logs share profiles)."""
     try:
         return parse_profile(text, source="profile_toml")
     except ScpsError as err:
@@ -387,7 +390,8 @@ def _since(name: str, since: str, record: Mapping[str, str], source: str) -> str
 
 
 def parse(record: Mapping[str, str], source: str | Path) -> RunMetadata:
-    """The typed, checked metadata of a log (:func:`upgrade` first).
+    """The typed, checked metadata of a log (:func:`upgrade` first); the same record parsed
+    again (the readers of one log) is the same value, parsed once. Treat it as read-only.
 
     Args:
         record: the ``scps.run`` record as read.
@@ -397,8 +401,12 @@ def parse(record: Mapping[str, str], source: str | Path) -> RunMetadata:
         LogError: one line naming ``source`` and the first missing, malformed or contradictory
             key.
     """
-    where = str(source)
-    full = upgrade(record, where)
+    return _parse(tuple(record.items()), str(source))
+
+
+@functools.lru_cache(maxsize=256)
+def _parse(items: tuple[tuple[str, str], ...], where: str) -> RunMetadata:
+    full = upgrade(dict(items), where)
     values: dict[str, Any] = {}
     for name, f in _fields():
         values[f.name] = _decode(full, name, f.metadata["codec"], where)
@@ -470,8 +478,13 @@ def _check_env(meta: RunMetadata, source: str) -> None:
 _TERM_PARTS = ("name", "kind", "function", "builtin", "weight")
 
 
+@functools.lru_cache(maxsize=64)
+def _term_parts(profile_toml: str) -> list[dict[str, Any]]:
+    return [{k: t[k] for k in _TERM_PARTS} for t in describe_terms(_profile(profile_toml))]
+
+
 def _check_terms(meta: RunMetadata, source: str) -> None:
-    expected = [{k: t[k] for k in _TERM_PARTS} for t in describe_terms(meta.profile)]
+    expected = _term_parts(profile_to_toml(meta.profile))
     try:
         logged = [{k: t[k] for k in _TERM_PARTS} for t in meta.terms]
     except (TypeError, KeyError):
