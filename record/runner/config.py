@@ -138,9 +138,11 @@ class RunConfig:
                              f"{', '.join(METHODS)}")
         for name in ("delta", "beta", "temperature"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
+            if isinstance(value, bool) or not isinstance(value, int | float) \
+                    or not (math.isfinite(value) and value > 0):
                 raise FieldError(name, f"must be a finite number > 0, got {value}")
-        if not 1 <= self.episodes <= 1000:
+        if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) \
+                or not 1 <= self.episodes <= 1000:
             raise FieldError("episodes", f"must be in 1..1000, got {self.episodes}")
         if isinstance(self.base_seed, bool) or not isinstance(self.base_seed, int) \
                 or self.base_seed < 0:
