@@ -318,3 +318,14 @@ def test_columns_older_logs_lack_are_derived_in_one_place() -> None:
     assert set(upgraded) == {"ego_lane", "step"}
     assert (upgraded["ego_lane"] == columns["ego_lane"]).all()
     assert upgraded["ego_lane"].dtype == columns["ego_lane"].dtype
+
+
+def test_the_writer_never_writes_a_record_the_readers_refuse() -> None:
+    import dataclasses
+
+    meta = metadata.parse(run_metadata(), "x")
+    bad = dataclasses.replace(meta, env_config={**IN_DISTRIBUTION, "policy_frequency": 0})
+    with pytest.raises(LogError, match="the metadata to be written: log metadata 'env_config'"):
+        metadata.write(bad)
+    with pytest.raises(LogError, match="'terms' does not describe"):
+        metadata.write(dataclasses.replace(meta, terms=[]))

@@ -305,7 +305,14 @@ def digest(record: Mapping[str, str]) -> str:
 
 
 def write(meta: RunMetadata) -> dict[str, str]:
-    """The ``scps.run`` record of ``meta``: ``schema_version``, every key, the digest last."""
+    """The ``scps.run`` record of ``meta``: ``schema_version``, every key, the digest last.
+
+    The record is parsed back before it is returned, so a writer never starts a log that the
+    readers would refuse.
+
+    Raises:
+        LogError: ``meta`` holds a value :func:`parse` refuses (naming the key).
+    """
     out = {"schema_version": str(schema.SCHEMA_VERSION)}
     for name, f in _fields():
         out[name] = f.metadata["codec"].encode(getattr(meta, f.name))
@@ -314,6 +321,7 @@ def write(meta: RunMetadata) -> dict[str, str]:
         elif name == "profile_toml":
             out["profile"] = DERIVED["profile"](meta)
     out[DIGEST_KEY] = digest(out)
+    parse(out, "the metadata to be written")
     return out
 
 
