@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from record.logs.metadata import policy_period_s
 from record.agents.policy import FunctionAgent, QPolicy, load_agent
+from record.logs.metadata import policy_period_s
 from record.sim.scenes import scene_from_env
 from scps.history import EpisodeState
 from scps.scene import SceneBatch
