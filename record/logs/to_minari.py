@@ -26,13 +26,14 @@ Minari is an optional dependency (``pip install "scps[minari]"``).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from record.logs import metadata as run_metadata
+from record.logs.metadata import RunMetadata
 from scps.errors import ScpsError
 
 #: per-action (T, 5) info fields, copied from the log's columns of the same name
@@ -62,14 +63,13 @@ class LoggedEpisode:
     filter: bool
 
 
-def env_of(metadata: dict[str, str]) -> tuple[str, dict[str, Any]]:
+def env_of(meta: RunMetadata) -> tuple[str, dict[str, Any]]:
     """(highway-env id, config overrides) a log was recorded in: the overrides apply to
     ``highway-fast-v0`` unless the logged environment name is another id of the family."""
     from record.sim.batchsim import ENV_IDS
     from record.sim.envs import ENV_ID
 
-    name = metadata.get("env", "")
-    return (name if name in ENV_IDS else ENV_ID), json.loads(metadata["env_config"])
+    return (meta.env if meta.env in ENV_IDS else ENV_ID), dict(meta.env_config)
 
 
 def read_episodes(paths: list[Path]) -> tuple[str, dict[str, Any], list[LoggedEpisode]]:
@@ -79,20 +79,21 @@ def read_episodes(paths: list[Path]) -> tuple[str, dict[str, Any], list[LoggedEp
         ExportError: no finished episode, or logs of different environments.
         LogError: an unreadable log (as ``scps analyze``).
     """
-    from record.logs.logread import logged_terms, read_columns
+    from record.logs.logread import read_columns
 
     env: tuple[str, dict[str, Any]] | None = None
     episodes: list[LoggedEpisode] = []
     for path in paths:
         raw, columns = read_columns(path)
-        this = env_of(raw.metadata)
+        meta = run_metadata.parse(raw.metadata, path)
+        this = env_of(meta)
         if env is not None and this != env:
             raise ExportError(f"{path} was recorded in {this[0]} with config {this[1]}, the logs "
                               f"before it in {env[0]} with {env[1]}: a Minari dataset has one "
                               "environment; export them separately")
         env = this
-        terms = tuple(t["name"] for t in logged_terms(raw.metadata))
-        filter_on = bool(json.loads(raw.metadata.get("filter", "true")))
+        terms = tuple(t["name"] for t in meta.terms)
+        filter_on = meta.config.filter
         ends = np.cumsum([e.length for e in raw.episodes])
         for k, (episode, end) in enumerate(zip(raw.episodes, ends, strict=True)):
             rows = slice(int(end - episode.length), int(end))

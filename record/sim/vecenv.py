@@ -26,6 +26,7 @@ import numpy as np
 from gymnasium.error import ResetNeeded
 from stable_baselines3.common.vec_env import VecEnv
 
+from record.logs.metadata import policy_period_s
 from record.sim.batchsim import UnsupportedConfigError
 from record.sim.vector import BatchRows, observation_space
 
@@ -86,7 +87,7 @@ class BatchHighwayVecEnv(VecEnv):
         self._was_reset = False
         #: the N episodes' states of the supervisor's stateful terms (None: it has none)
         self.state: Any = None
-        self._dt_s = 1.0 / float(self.config["policy_frequency"])
+        self._dt_s = policy_period_s(self.config)
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> np.ndarray:
