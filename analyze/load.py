@@ -40,6 +40,7 @@ dataset instead of logs, so both give identical frames.
 from __future__ import annotations
 
 import functools
+import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -129,6 +130,8 @@ class RunInfo:
     planned_episodes: int
     env_sha256: str = ""
     profile_sha256: str = ""
+    #: the log's numeric fingerprint as recorded (JSON, :mod:`scps.numerics`; empty if none)
+    numerics: str = ""
 
     @property
     def method(self) -> str:
@@ -170,7 +173,8 @@ class RunInfo:
         return cls(path=path, key=meta.key, profile=meta.profile, experiment=meta.experiment,
                    base_seed=meta.config.base_seed, model_sha256=meta.model_sha256,
                    dt_s=meta.dt_s, planned_episodes=meta.config.episodes,
-                   env_sha256=meta.env_sha256, profile_sha256=meta.profile_sha256)
+                   env_sha256=meta.env_sha256, profile_sha256=meta.profile_sha256,
+                   numerics=json.dumps(meta.numerics, sort_keys=True) if meta.numerics else "")
 
 
 @functools.lru_cache(maxsize=1)
@@ -491,7 +495,31 @@ def read_runs(paths: Sequence[str | Path], *, per_action: bool = False, skip_bad
         raise ScpsError("no readable SCPS log: " + "; ".join(bad))
     for item in loaded:
         _note_incomplete(item, note)
+    _note_numerics([item.info for item in loaded], note)
     return loaded, notes
+
+
+def _note_numerics(infos: Sequence[RunInfo], note: Callable[[str], None]) -> None:
+    """One note when the logs come from different numeric fingerprints (:mod:`scps.numerics`):
+    the same seeds may then give values that differ in their last bits."""
+    from scps import numerics
+
+    groups: dict[str, list[RunInfo]] = {}
+    for info in infos:
+        identity = numerics.identity(numerics.decode(info.numerics)) if info.numerics else {}
+        groups.setdefault(json.dumps(identity, sort_keys=True), []).append(info)
+    if len(groups) < 2:
+        return
+    first, *others = sorted(groups.values(), key=len, reverse=True)
+    reference = numerics.decode(first[0].numerics)
+
+    def described(group: list[RunInfo]) -> str:
+        other = numerics.differences(numerics.decode(group[0].numerics), reference)
+        return f"{len(group)} log(s) such as {group[0].path.name} ({', '.join(other)})"
+
+    note(f"the logs come from {len(groups)} numeric fingerprints: {len(first)} log(s) such as "
+         f"{first[0].path.name}, and {'; '.join(described(g) for g in others)} against it; the "
+         "same seeds may give values differing in their last bits between them")
 
 
 def _note_incomplete(item: LoadedRun, note: Callable[[str], None]) -> None:

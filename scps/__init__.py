@@ -7,6 +7,8 @@ The core is numpy/scipy only: :func:`shape` (Algorithm 1 and every baseline), tr
 whole supervised decision in one object (:class:`Supervisor`).
 """
 
+# first: scps.numerics notes the numeric environment variables before numpy reads them
+from scps import numerics  # noqa: F401
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, NORM_NAMES, CostBreakdown, evaluate
 from scps.errors import ScpsError
 from scps.history import EpisodeState, evaluate_history

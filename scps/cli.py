@@ -18,7 +18,7 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from scps import __version__, signals
+from scps import __version__, numerics, signals
 from scps.errors import FieldError
 
 #: subcommand name -> module implementing it
@@ -41,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
         "record every decision to MCAP, analyse and replay the logs.",
     )
     parser.add_argument("--version", action="version", version=f"scps {__version__}")
+    parser.add_argument("--no-portable", action="store_true",
+                        help="run with this CPU's own numeric kernels instead of the portable "
+                        "ones (faster; logs then match only logs of the same CPU kind; also "
+                        f"{numerics.PORTABLE_VAR}=0); see docs/log-format.md, Reproducibility")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in SUBCOMMANDS.items():
         module = importlib.import_module(module_name)
@@ -57,13 +61,29 @@ def _field_flags(parser: argparse.ArgumentParser, renamed: dict[str, str]) -> di
     return {**flags, **renamed}
 
 
+def _portable_off(argv: Sequence[str]) -> bool:
+    """Whether ``--no-portable`` comes before the subcommand (where the parser takes it)."""
+    for arg in argv:
+        if arg in SUBCOMMANDS:
+            return False
+        if arg == "--no-portable":
+            return True
+    return False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``scps`` command; returns the process exit code.
 
     SIGINT and SIGTERM stop a command the same way: temporary outputs are removed, a log being
     recorded is closed as a readable ``.partial``, one line is printed and the exit code is 130
     (SIGINT) or 143 (SIGTERM).
+
+    Run as the console command (``argv`` None), it first starts itself again in portable
+    numerics (:func:`scps.numerics.restart_portable`) unless ``--no-portable`` or
+    ``SCPS_PORTABLE=0``; called with ``argv``, it computes as the calling process does.
     """
+    if argv is None and not _portable_off(sys.argv[1:]):
+        numerics.restart_portable(sys.argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

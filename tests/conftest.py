@@ -4,16 +4,27 @@ seconds."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import pytest
 from hypothesis import settings
+
+from scps import numerics
 
 # shared machines are noisy: no per-example deadline; CI runs a fixed, derandomised sample
 settings.register_profile("scps", deadline=None, derandomize=True, print_blob=True)
 settings.load_profile("scps")
 
 SHORT_ENV = {"duration": 4, "vehicles_count": 8}
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The exact comparisons with committed logs hold in portable numerics (scps/numerics.py),
+    which a process gets only at start-up: run the whole session again under them (here, where
+    pytest has given the terminal back; ``SCPS_PORTABLE=0``: not, and those tests skip).
+    Subprocesses and worker processes inherit them."""
+    numerics.restart_process(sys.orig_argv[1:])
 
 
 @pytest.fixture(autouse=True)
@@ -86,3 +97,12 @@ def tiny_ppo(tmp_path_factory: pytest.TempPathFactory, short_env: Path) -> Path:
     from stable_baselines3 import PPO
 
     return _train_tiny(PPO, short_env, tmp_path_factory.mktemp("model") / "tiny_ppo.zip")
+
+
+@pytest.fixture
+def portable_numerics() -> None:
+    """Skip a test that compares with a log recorded in portable numerics when this session
+    runs without them (``SCPS_PORTABLE=0``): the last bits would then depend on this CPU."""
+    if not numerics.in_effect():
+        pytest.skip("compares with a log recorded in portable numerics; this session runs "
+                    "with this CPU's own (SCPS_PORTABLE=0)")

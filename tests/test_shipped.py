@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.reader import NonSeekingReader
 
 from record.agents.policy import load_policy
@@ -39,8 +40,10 @@ def _step_payloads(path: Path, episode: int) -> list[bytes]:
                 and schema.Step.FromString(m.data).episode == episode]
 
 
+@pytest.mark.usefixtures("portable_numerics")
 def test_rerecording_an_episode_gives_identical_payloads(tmp_path: Path) -> None:
-    """Same model, seed and configuration: byte-identical step messages (episode 0)."""
+    """Same model, seed and configuration: byte-identical step messages (episode 0), on any
+    x86-64 CPU (the fixture was recorded in portable numerics, as this session runs)."""
     from record.runner.run import run_tasks
 
     out = tmp_path / "again.mcap"

@@ -54,6 +54,7 @@ def _assert_redecided_exactly(path: Path) -> None:
     assert steps >= 3 * 4
 
 
+@pytest.mark.usefixtures("portable_numerics")
 @pytest.mark.parametrize("path", FIXTURES, ids=lambda p: p.name)
 def test_redeciding_the_fixture_gives_the_logged_fields(path: Path) -> None:
     _assert_redecided_exactly(path)

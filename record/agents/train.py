@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from record.sim.envs import fast_sim_installed, resolve_env
+from scps import numerics
 from scps.errors import FieldError, ScpsError
 from scps.outputs import atomic_output, claim_exclusive, write_text
 
@@ -159,7 +160,8 @@ def _make_vec_env(config: TrainConfig, sim: str = "auto") -> Any:
         return VecMonitor(batch)
     vec_cls = SubprocVecEnv if config.n_envs > 1 else DummyVecEnv
     factory = partial(_training_env, env_config, fast_sim_installed())
-    return make_vec_env(factory, n_envs=config.n_envs, seed=config.seed, vec_env_cls=vec_cls)
+    with numerics.workers_inherit():  # SubprocVecEnv workers start with this process's numerics
+        return make_vec_env(factory, n_envs=config.n_envs, seed=config.seed, vec_env_cls=vec_cls)
 
 
 def _new_model(config: TrainConfig, env: Any) -> Any:

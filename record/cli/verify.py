@@ -21,12 +21,20 @@ def run(args: argparse.Namespace) -> int:
     """Run ``scps verify``; exit 1 if any log differs or has no finished episode."""
     from record.logs.logread import find_logs
     from record.logs.verify import verify_log
+    from scps import numerics
     from scps.profiles import load_profile
 
     profile = load_profile(args.profile) if args.profile else None
+    here = numerics.fingerprint()
+    print(f"numerics here: {numerics.describe(here)}")
     failed = 0
     for path in find_logs(args.paths):
         report = verify_log(path, profile)
+        print(f"{path}: recorded under {numerics.describe(report.numerics)}")
+        other = numerics.differences(report.numerics, here)
+        if other:
+            print(f"note: recomputed under other numerics ({'; '.join(other)}, recorded vs "
+                  "here): floating-point fields may differ in their last bits")
         if report.note is not None:
             print(f"note: {report.note}; only the finished episodes are checked")
         if report.ok:

@@ -215,6 +215,8 @@ class RunMetadata:
         experiment: the experiment index.
         package_versions: package -> version of the recording's environment.
         git_commit: the project's commit (``+dirty`` when modified).
+        numerics: the recording process's numeric fingerprint (:func:`scps.numerics.fingerprint`;
+            empty for a log written before it existed).
     """
 
     config: RunConfig = field(metadata=key(CONFIG))
@@ -228,6 +230,7 @@ class RunMetadata:
     experiment: int = field(metadata=key(INTEGER))
     package_versions: dict[str, str] = field(metadata=key(STRING_MAP))
     git_commit: str = field(metadata=key(TEXT))
+    numerics: dict[str, str] = field(default_factory=dict, metadata=key(STRING_MAP, since="{}"))
 
     @property
     def method(self) -> str:

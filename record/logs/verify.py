@@ -16,6 +16,7 @@ import numpy.typing as npt
 from record.logs import metadata as run_metadata
 from record.logs.logread import read_columns
 from record.sim.scenes import history, scenes_from_columns
+from scps import numerics
 from scps.costs import evaluate_terms, front_ttc_s, profile_terms
 from scps.errors import ScpsError
 from scps.profiles import Profile
@@ -44,6 +45,8 @@ class VerifyReport:
     note: str | None = None
     mismatches: dict[str, int] = field(default_factory=dict)
     first: dict[str, tuple[int, int]] = field(default_factory=dict)
+    #: the log's numeric fingerprint (:mod:`scps.numerics`; empty for a log without one)
+    numerics: dict[str, str] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -95,7 +98,8 @@ def verify_log(path: str | Path, profile: Profile | None = None) -> VerifyReport
     report = VerifyReport(Path(path), steps=len(columns.get("step", ())),
                           episodes=len(contents.episodes),
                           planned_episodes=meta.config.episodes,
-                          truncated=contents.truncated, note=contents.completeness_note())
+                          truncated=contents.truncated, note=contents.completeness_note(),
+                          numerics=numerics.decode(contents.metadata.get("numerics")))
     if not report.steps:
         return report
     config = meta.config

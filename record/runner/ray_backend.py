@@ -130,7 +130,15 @@ def simulate_chunk(chunk: Chunk, files: dict[str, bytes],
     _init_worker(fast_sim)
     task = Task(localise(chunk.task.config, files), chunk.task.experiment, chunk.task.path)
     records = [simulate((task, episode)) for episode in range(chunk.first, chunk.first + chunk.count)]
-    return records, package_versions()
+    return records, {**package_versions(), **numeric_identity()}
+
+
+def numeric_identity() -> dict[str, str]:
+    """This process's numeric identity (:func:`scps.numerics.identity`), as ``numerics.<field>``
+    entries checked between the workers and the driver like the package versions."""
+    from scps import numerics
+
+    return {f"numerics.{k}": v for k, v in numerics.identity(numerics.fingerprint()).items()}
 
 
 # ------------------------------------------------------------------------------ driver
@@ -164,8 +172,12 @@ def _start(ray: Any, address: str | None, workers: int) -> bool:
     """Connect to ``address`` or start a local instance with ``workers`` CPUs; True if started."""
     if ray.is_initialized():
         return False
+    from scps import numerics
+
+    # the workers start with the driver's numeric variables (portable mode, or not)
     options: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": True,
-                               "configure_logging": True}
+                               "configure_logging": True,
+                               "runtime_env": {"env_vars": numerics.worker_environment()}}
     if address:
         check_reachable(address)
     try:
@@ -184,7 +196,8 @@ def _check_versions(worker: dict[str, str], driver: dict[str, str]) -> None:
     different = {k: (worker.get(k), v) for k, v in driver.items() if worker.get(k) != v}
     if different:
         listed = ", ".join(f"{k} {w} on a worker but {d} here" for k, (w, d) in different.items())
-        raise ScpsError(f"Ray workers run other package versions than the driver ({listed}); "
+        raise ScpsError(f"Ray workers run other package versions or numerics than the driver "
+                        f"({listed}); "
                         "the logs would not be reproducible")
 
 
@@ -237,7 +250,7 @@ def _results(ray: Any, jobs: Sequence[Job], workers: int, started: bool) -> Iter
         files_ref = ray.put(bundle_files([task for task, _ in jobs]))
         remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(simulate_chunk)
         pending = deque(chunk_jobs(jobs, chunk_size(len(jobs), cpus)))
-        driver = package_versions()
+        driver = {**package_versions(), **numeric_identity()}
         while pending or in_flight:
             while pending and len(in_flight) < IN_FLIGHT_PER_CPU * cpus:
                 chunk = pending.popleft()

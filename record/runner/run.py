@@ -27,6 +27,7 @@ from record.logs.logfile import EpisodeRecord, LogError, LogWriter, partial_path
 from record.logs.logread import read_log
 from record.runner.config import RunConfig, Task
 from record.sim.envs import fast_sim_installed, resolve_env
+from scps import numerics
 from scps.costs import describe_terms
 from scps.errors import FieldError, ScpsError
 from scps.outputs import check_unclaimed, refuse_inputs
@@ -96,7 +97,8 @@ def metadata_record(config: RunConfig, experiment: int, model_sha256: str, *, pr
         config=config, profile=profile, terms=describe_terms(profile), env=env_name,
         env_config=json.loads(json.dumps(env_config, default=str)),
         model_path=config.agent_name(), model_sha256=model_sha256, agent=agent,
-        experiment=experiment, package_versions=package_versions(), git_commit=git_commit()))
+        experiment=experiment, package_versions=package_versions(), git_commit=git_commit(),
+        numerics=numerics.fingerprint()))
 
 
 # ------------------------------------------------------------------------------ resume
@@ -138,6 +140,12 @@ def task_status(task: Task, model_sha256: str) -> str:
     if differences:
         raise ScpsError(f"output {task.path} holds another configuration "
                         f"({'; '.join(differences)}); choose another output or remove it")
+    other = numerics.differences(numerics.decode(contents.metadata.get("numerics")),
+                                 numerics.fingerprint())
+    if other:
+        raise ScpsError(f"output {task.path} was recorded under other numerics "
+                        f"({'; '.join(other)}, recorded vs here); the logs would mix them: "
+                        "record to another output, or remove it")
     if len(contents.episodes) != task.config.episodes or contents.truncated:
         raise ScpsError(f"output {task.path} is an incomplete log; remove it to record again")
     return "done"
@@ -223,8 +231,10 @@ def _episode_results(jobs: Sequence[tuple[Task, int]], workers: int,
             yield from _batch_results(group) if batched else map(simulate, group)
         return
     context = mp.get_context("spawn")
-    with context.Pool(workers, initializer=_init_pool_worker,
-                      initargs=(fast_sim_installed(),)) as pool:
+    with numerics.workers_inherit():  # the workers start with this process's numerics
+        pool = context.Pool(workers, initializer=_init_pool_worker,
+                            initargs=(fast_sim_installed(),))
+    with pool:
         for batched, group in groups:
             if not batched:
                 yield from pool.imap(simulate, group, chunksize=1)
