@@ -131,3 +131,20 @@ def test_a_second_run_into_the_same_output_fails_at_once(tmp_path: Path, short_e
     monkeypatch.setattr(train_module, "_train", lambda config, sim: seen.append("trained"))
     train(_config(out, short_env))
     assert seen == ["out", "trained"] and not (out / train_module.LOCK_NAME).exists()
+
+
+def test_resume_under_other_numerics_is_refused(tmp_path: Path, short_env: Path) -> None:
+    """train_config.json records the numeric fingerprint; --resume under another one would mix
+    two kinds of numerics in one run, so it is refused in one line."""
+    import json
+
+    from scps.errors import ScpsError
+
+    out = tmp_path / "r"
+    train(_config(out, short_env, timesteps=40))
+    config = json.loads((out / "train_config.json").read_text())
+    assert config["numerics"]["numpy"] and config["numerics"]["portable"] in ("true", "false")
+    config["numerics"]["numpy"] = "0.0.1"
+    (out / "train_config.json").write_text(json.dumps(config))
+    with pytest.raises(ScpsError, match="trained under other numerics .*numpy '0.0.1' vs"):
+        train(_config(out, short_env, timesteps=80, resume=True))

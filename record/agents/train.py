@@ -5,7 +5,7 @@ Training writes into one output directory::
     OUT/model.zip                 final model (SB3 DQN zip)
     OUT/train_log.csv             one row per finished episode: timestep, return, length, crashed
     OUT/learning_curve.png        rolling return and crash rate against timesteps
-    OUT/train_config.json         the TrainConfig used
+    OUT/train_config.json         the TrainConfig used and the numeric fingerprint
     OUT/checkpoints/latest.zip    periodic checkpoint (model + optimiser state)
     OUT/checkpoints/replay_buffer.pkl   replay buffer at that checkpoint (for --resume)
 
@@ -318,14 +318,32 @@ def _claimed(out: Path) -> Iterator[None]:
         held.close()
 
 
+def _check_same_numerics(path: Path, fingerprint: dict[str, str]) -> None:
+    """Refuse to resume a run trained under other numerics (:mod:`scps.numerics`): it would mix
+    them; a run recorded before fingerprints existed has none and is refused too."""
+    try:
+        recorded = json.loads(path.read_text()).get("numerics") or {}
+    except (OSError, ValueError, AttributeError):
+        return  # no readable config: nothing was trained to resume (a fresh start)
+    other = numerics.differences({str(k): str(v) for k, v in recorded.items()}, fingerprint)
+    if other:
+        raise ScpsError(f"{path.parent} was trained under other numerics ({'; '.join(other)}, "
+                        "there vs here); resuming would mix them: train anew with --force, or "
+                        "resume where it was trained")
+
+
 def _train(config: TrainConfig, sim: str) -> Path:
     import torch
     from stable_baselines3 import DQN
 
     torch.set_num_threads(config.torch_threads)
+    fingerprint = numerics.fingerprint()
+    if config.resume and (config.out / "checkpoints" / "latest.zip").exists():
+        _check_same_numerics(config.out / "train_config.json", fingerprint)
     write_text(config.out / "train_config.json",
-               json.dumps({k: str(v) if isinstance(v, Path) else v
-                           for k, v in asdict(config).items()}, indent=2) + "\n")
+               json.dumps({**{k: str(v) if isinstance(v, Path) else v
+                              for k, v in asdict(config).items()}, "numerics": fingerprint},
+                          indent=2) + "\n")
     env = _make_vec_env(config, sim)
     ckpt = config.out / "checkpoints" / "latest.zip"
     log_path = config.out / "train_log.csv"

@@ -362,6 +362,11 @@ def run_tasks(tasks: Sequence[Task], *, workers: int = 1, progress: bool = True,
     highway-env runs as the caller has it (worker processes too): wrap the call in
     ``record.sim.fastsim.patched()`` for the bit-exact speed-ups, as ``scps record`` does.
 
+    The numerics are the calling process's (worker processes start with its variables): the
+    logs are the same on every x86-64 CPU only if it was started in portable mode, as ``scps
+    record`` is (``eval "$(python -m scps.portable)"``, :mod:`scps.numerics`); each log's
+    ``numerics`` metadata says whether it was.
+
     Args:
         tasks: the tasks, each with its own output path.
         workers: processes simulating episodes (1 = in this process), 1..MAX_WORKERS and

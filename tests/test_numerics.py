@@ -1,0 +1,149 @@
+"""Portable numerics (scps/numerics.py): the environment it sets, the fingerprint, and recordings
+at two dispatch levels that are byte-identical in portable mode and differ without it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from record.logs.logread import read_log
+from scps import numerics
+from scps.cli import _portable_off
+
+
+def test_portable_variables_disable_every_dispatch_target_and_keep_the_users() -> None:
+    targets = numerics.dispatch_targets()
+    assert targets and "X86_V2" not in targets  # the baseline is never a dispatch target
+    values = numerics.portable_variables({"NPY_DISABLE_CPU_FEATURES": "AVX512_ICL  X86_V4",
+                                          "GLIBC_TUNABLES": "glibc.malloc.check=3"})
+    words = values["NPY_DISABLE_CPU_FEATURES"].split()
+    assert words[:2] == ["AVX512_ICL", "X86_V4"] and set(words) == set(targets)
+    assert len(words) == len(set(words))
+    assert values["GLIBC_TUNABLES"] == ("glibc.malloc.check=3:glibc.cpu.hwcaps="
+                                        + ",".join(numerics.GLIBC_HIDDEN))
+    assert {k: values[k] for k in numerics.PINNED} == numerics.PINNED
+
+
+def test_glibc_hwcaps_already_set_are_extended_not_duplicated() -> None:
+    tunables = numerics.portable_variables(
+        {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX512F,-FMA:glibc.malloc.check=3"})["GLIBC_TUNABLES"]
+    hwcaps, malloc = tunables.split(":")
+    assert malloc == "glibc.malloc.check=3"
+    caps = hwcaps.removeprefix("glibc.cpu.hwcaps=").split(",")
+    assert caps[:2] == ["-AVX512F", "-FMA"] and set(caps) == {"-AVX512F", *numerics.GLIBC_HIDDEN}
+    assert len(caps) == len(set(caps))
+
+
+def test_portable_values_are_a_fixed_point() -> None:
+    once = numerics.portable_variables({})
+    assert numerics.portable_variables(once) == once
+    assert numerics._is_portable(once) and not numerics._is_portable({})
+    assert not numerics._is_portable({**once, "OPENBLAS_CORETYPE": "Haswell"})
+
+
+@pytest.mark.parametrize(("value", "on"), [("", True), ("1", True), ("0", False),
+                                           ("off", False), (" False ", False), ("no", False)])
+def test_scps_portable_variable(value: str, on: bool) -> None:
+    assert numerics.requested({"SCPS_PORTABLE": value}) is on
+
+
+def test_no_portable_flag_counts_only_before_the_subcommand() -> None:
+    assert _portable_off(["--no-portable", "record", "--episodes", "1"])
+    assert not _portable_off(["record", "--no-portable"])  # argparse refuses it there
+    assert not _portable_off(["record"]) and not _portable_off([])
+
+
+def test_identity_ignores_the_cpu_only_in_portable_mode() -> None:
+    base = {"portable": "true", "numpy": "2.4.6", "numpy_baseline": "X86_V2",
+            "libc": "glibc 2.36", "machine": "x86_64", "simd_enabled": "",
+            "openblas_core": "Nehalem", "cpu_model": "AMD EPYC", "platform": "Linux-a"}
+    other_cpu = {**base, "cpu_model": "Intel Xeon", "platform": "Linux-b"}
+    assert numerics.differences(base, other_cpu) == []
+    host = {**base, "portable": "false", "simd_enabled": "X86_V3 X86_V4"}
+    assert numerics.differences(host, {**host, "cpu_model": "Intel Xeon"}) == [
+        "cpu_model 'AMD EPYC' vs 'Intel Xeon'"]
+    assert "portable 'false' vs 'true'" in numerics.differences(host, base)
+    assert numerics.differences({}, base) == ["fingerprint missing in one of them"]
+    assert numerics.differences({}, {}) == []
+
+
+def test_fingerprint_round_trips_and_garbage_decodes_to_nothing() -> None:
+    fingerprint = numerics.fingerprint()
+    assert numerics.decode(numerics.encode(fingerprint)) == fingerprint
+    assert set(fingerprint) >= {"portable", "numpy", "simd_found", "simd_enabled", "cpu_model",
+                                "libc", "platform"}
+    assert numerics.decode("not json") == {} and numerics.decode("[1]") == {}
+    assert numerics.decode(None) == {}
+
+
+def test_this_session_runs_portable_unless_opted_out() -> None:
+    """conftest.py starts the session again in portable numerics: this test fails if it did not."""
+    if not numerics.requested():
+        pytest.skip("SCPS_PORTABLE=0")
+    assert numerics.in_effect(), numerics.describe(numerics.fingerprint())
+    assert numerics.enabled_targets() == []
+    assert numerics.fingerprint()["portable"] == "true"
+
+
+# ------------------------------------------------------------------------------ two dispatch levels
+#: an x86-64-v2 CPU as this one can play it: no numpy SIMD target, libm without FMA, OpenBLAS v2
+EMULATED_V2 = {"NPY_DISABLE_CPU_FEATURES": " ".join(numerics.dispatch_targets()),
+               "GLIBC_TUNABLES": "glibc.cpu.hwcaps=-FMA,-FMA4", "OPENBLAS_CORETYPE": "Nehalem"}
+
+
+def _record(out: Path, *, portable: bool, extra: dict[str, str], workers: int) -> dict[str, str]:
+    """``scps record`` in a fresh process started with ``extra`` on top of a clean environment."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in (*numerics.VARIABLES, numerics.REEXEC_VAR, numerics.PORTABLE_VAR)}
+    env.update(extra)
+    env[numerics.PORTABLE_VAR] = "1" if portable else "0"
+    subprocess.run([sys.executable, "-m", "scps.cli", "record", "--episodes", "2", "--seed", "5",
+                    "--workers", str(workers), "--sim", "batch", "--no-progress", "--out", str(out)],
+                   env=env, check=True, capture_output=True, timeout=600)
+    return numerics.decode(read_log(out).metadata["numerics"])
+
+
+def _steps(path: Path) -> list[bytes]:
+    from mcap.reader import NonSeekingReader
+
+    from record.logs import schema
+
+    with path.open("rb") as handle:
+        return [m.data for _, c, m in NonSeekingReader(handle).iter_messages(log_time_order=False)
+                if c.topic == schema.STEP_TOPIC]
+
+
+def test_two_dispatch_levels_give_identical_logs_only_in_portable_mode(tmp_path: Path) -> None:
+    """The host's own dispatch and an emulated x86-64-v2 host: the step messages differ without
+    portable mode and are byte-identical with it (in the main process and in pool workers,
+    started from an emulated AVX2 host too); each log's fingerprint says which it was."""
+    host = _record(tmp_path / "host.mcap", portable=False, extra={}, workers=1)
+    if not host["simd_found"] and "fma" not in Path("/proc/cpuinfo").read_text():
+        pytest.skip("this CPU has nothing above x86-64-v2 to compare with")
+    v2 = _record(tmp_path / "v2.mcap", portable=False, extra=EMULATED_V2, workers=1)
+    assert host["portable"] == v2["portable"] == "false"
+    assert v2["simd_enabled"] == "" and host["simd_enabled"] == host["simd_found"]
+    assert _steps(tmp_path / "host.mcap") != _steps(tmp_path / "v2.mcap"), \
+        "the two dispatch levels no longer differ: this test shows nothing about portable mode"
+
+    a = _record(tmp_path / "a.mcap", portable=True, extra={}, workers=1)
+    avx2 = {"NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL"}
+    b = _record(tmp_path / "b.mcap", portable=True, extra=avx2, workers=2)
+    assert a["portable"] == b["portable"] == "true" and a["simd_enabled"] == b["simd_enabled"] == ""
+    assert json.loads(b["environment"])["NPY_DISABLE_CPU_FEATURES"].startswith("X86_V4 AVX512_ICL")
+    assert _steps(tmp_path / "a.mcap") == _steps(tmp_path / "b.mcap")
+    assert _steps(tmp_path / "a.mcap") != _steps(tmp_path / "host.mcap")
+
+    # going on with the non-portable output in portable mode: refused in one line, not mixed
+    env = {**os.environ, numerics.PORTABLE_VAR: "1"}
+    again = subprocess.run([sys.executable, "-m", "scps.cli", "record", "--episodes", "2",
+                            "--seed", "5", "--workers", "1", "--no-progress", "--out",
+                            str(tmp_path / "host.mcap")], env=env, capture_output=True, text=True,
+                           timeout=600)
+    assert again.returncode == 2, again.stderr
+    assert again.stderr.count("\n") == 1 and "recorded under other numerics" in again.stderr
