@@ -131,8 +131,9 @@ def main() -> None:
                 best[portable][name] = min(seconds, best[portable].get(name, float("inf")))
     print(f"{'workload':16s} {'native':>12s} {'portable':>12s} {'ratio':>7s}")
     for name, (unit, scale) in UNITS.items():
-        native, portable = best[False][name], best[True][name]
-        print(f"{name:16s} {native * scale:12.2f} {portable * scale:12.2f} {portable / native:7.3f}"
+        native_s, portable_s = best[False][name], best[True][name]
+        print(f"{name:16s} {native_s * scale:12.2f} {portable_s * scale:12.2f} "
+              f"{portable_s / native_s:7.3f}"
               f"  ({unit}; portable/native)")
 
 

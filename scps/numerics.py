@@ -306,13 +306,14 @@ def decode(text: str | None) -> dict[str, str]:
 
 
 def differences(a: Mapping[str, str], b: Mapping[str, str]) -> list[str]:
-    """``"<field> <a> vs <b>"`` for each field where two fingerprints' identities differ (a
-    missing fingerprint differs from any other)."""
+    """``"<field> <a> vs <b>"`` for each field of either fingerprint's identity on which they
+    differ, in :data:`IDENTITY_PORTABLE` + :data:`IDENTITY_HOST` order (a missing fingerprint
+    differs from any other)."""
     if not a or not b:
         return [] if not a and not b else ["fingerprint missing in one of them"]
-    ia, ib = identity(a), identity(b)
-    return [f"{k} {ia.get(k, 'unknown')!r} vs {ib.get(k, 'unknown')!r}"
-            for k in sorted(set(ia) | set(ib)) if ia.get(k) != ib.get(k)]
+    keys = set(identity(a)) | set(identity(b))
+    return [f"{k} {a.get(k, 'unknown')!r} vs {b.get(k, 'unknown')!r}"
+            for k in (*IDENTITY_PORTABLE, *IDENTITY_HOST) if k in keys and a.get(k) != b.get(k)]
 
 
 def describe(fingerprint: Mapping[str, str]) -> str:

@@ -147,3 +147,45 @@ def test_two_dispatch_levels_give_identical_logs_only_in_portable_mode(tmp_path:
                            timeout=600)
     assert again.returncode == 2, again.stderr
     assert again.stderr.count("\n") == 1 and "recorded under other numerics" in again.stderr
+
+
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "in-distribution_adaptive_cautious_3ep.mcap"
+
+
+def _copy_with(out: Path, **changes: str) -> Path:
+    """The fixture written again as another experiment, with metadata ``changes``."""
+    from record.logs.logfile import LogWriter
+    from record.logs.logread import episode_records
+
+    metadata = {k: v for k, v in read_log(FIXTURE).metadata.items() if k != "schema_version"}
+    with LogWriter(out, {**metadata, "experiment": "1", **changes}, view=False) as log:
+        for record in episode_records(FIXTURE):
+            log.write_episode(record)
+        log.mark_complete()
+    return out
+
+
+def test_analyze_notes_logs_of_different_fingerprints(tmp_path: Path) -> None:
+    from analyze.load import read_runs
+
+    fingerprint = numerics.decode(read_log(FIXTURE).metadata["numerics"])
+    assert fingerprint["portable"] == "true"  # the shipped fixture was recorded portably
+    same = _copy_with(tmp_path / "same.mcap", numerics=numerics.encode(
+        {**fingerprint, "cpu_model": "Some Other CPU", "simd_found": ""}))
+    assert not [n for n in read_runs([FIXTURE, same])[1] if "numeric" in n]
+    other = _copy_with(tmp_path / "other.mcap", numerics=numerics.encode(
+        {**fingerprint, "portable": "false", "simd_enabled": "X86_V3"}))
+    notes = [n for n in read_runs([FIXTURE, other])[1] if "numeric" in n]
+    assert len(notes) == 1 and "2 numeric fingerprints" in notes[0]
+    assert ("portable 'false' vs 'true', simd_enabled 'X86_V3' vs ''" in notes[0]
+            or "portable 'true' vs 'false', simd_enabled '' vs 'X86_V3'" in notes[0]), notes[0]
+
+
+def test_verify_prints_the_fingerprint(capsys: pytest.CaptureFixture[str]) -> None:
+    from scps.cli import main
+
+    assert main(["verify", str(FIXTURE)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("numerics here: portable, numpy ")
+    assert f"{FIXTURE}: recorded under portable, numpy " in out
+    assert "other numerics" not in out
