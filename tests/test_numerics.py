@@ -189,3 +189,25 @@ def test_verify_prints_the_fingerprint(capsys: pytest.CaptureFixture[str]) -> No
     assert out.startswith("numerics here: portable, numpy ")
     assert f"{FIXTURE}: recorded under portable, numpy " in out
     assert "other numerics" not in out
+
+
+def test_restart_happens_once_and_only_when_needed(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[tuple[str, list[str], dict[str, str]]] = []
+    monkeypatch.setattr(os, "execve", lambda path, args, env: calls.append((path, args, env)))
+    monkeypatch.setattr(numerics, "START_ENVIRONMENT", {})  # as a process started natively
+    monkeypatch.delenv(numerics.REEXEC_VAR, raising=False)
+    monkeypatch.setenv(numerics.PORTABLE_VAR, "0")
+    numerics.restart_process(["-c", "pass"])
+    assert calls == []  # opted out
+    monkeypatch.setenv(numerics.PORTABLE_VAR, "1")
+    numerics.restart_process(["-c", "pass"])
+    (path, args, env), = calls
+    assert path == sys.executable and args == [sys.executable, "-c", "pass"]
+    assert env[numerics.REEXEC_VAR] == "1" and numerics._is_portable(env)
+    monkeypatch.setenv(numerics.REEXEC_VAR, "1")  # the restarted process itself: never again
+    numerics.restart_process(["-c", "pass"])
+    assert len(calls) == 1
+    monkeypatch.delenv(numerics.REEXEC_VAR)
+    monkeypatch.setattr(numerics, "START_ENVIRONMENT", numerics.portable_variables({}))
+    numerics.restart_process(["-c", "pass"])  # started portable: nothing to do
+    assert len(calls) == 1
