@@ -28,6 +28,7 @@ path                                  archetype       content
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import rerun as rr
@@ -117,30 +118,50 @@ def log_bars(rec: rr.RecordingStream, times: list[rr.TimeColumn], replay: Replay
             centers=centers, half_sizes=drawn, radii=radius).partition(np.full(n, NUM_ACTIONS)))
 
 
-def marks(replay: Replay) -> list[list[list[str]]]:
-    """(N, 5) lists of each action's marks: ``logged``, ``replay``, ``base max``, ``unsafe``."""
-    logged = np.asarray(replay.columns["action"], dtype=np.intp)
-    chosen = np.argmax(np.asarray(replay.result.probs), axis=1)
-    base_max = np.argmax(np.asarray(replay.columns["probs_base"]), axis=1)
-    unsafe = np.asarray(replay.costs.violation) > 0
+def marks(replay: Replay, rows: Sequence[int] | None = None) -> list[list[list[str]]]:
+    """(N, 5) lists of each action's marks: ``logged``, ``replay``, ``base max``, ``unsafe``
+    (one pass over the steps).
+
+    Args:
+        replay: the replay.
+        rows: the steps to mark (all N by default).
+    """
+    take = slice(None) if rows is None else np.asarray(rows, dtype=np.intp)
+    logged = np.asarray(replay.columns["action"], dtype=np.intp)[take].tolist()
+    chosen = np.argmax(np.asarray(replay.result.probs)[take], axis=1).tolist()
+    base_max = np.argmax(np.asarray(replay.columns["probs_base"])[take], axis=1).tolist()
+    unsafe = (np.asarray(replay.costs.violation)[take] > 0).tolist()
     return [[[mark for mark, on in (("logged", logged[row] == a), ("replay", chosen[row] == a),
-                                    ("base max", base_max[row] == a), ("unsafe", unsafe[row, a]))
+                                    ("base max", base_max[row] == a), ("unsafe", unsafe[row][a]))
               if on] for a in range(NUM_ACTIONS)] for row in range(len(logged))]
 
 
-def log_actions(rec: rr.RecordingStream, times: list[rr.TimeColumn], replay: Replay) -> None:
-    """/decision/actions: each group's action name with its marks (red if unsafe, orange if the
-    replay chose it), and the frames around the logged and the chosen action."""
-    step_marks = marks(replay)
-    n = len(step_marks)
-    positions = np.tile(np.column_stack([np.arange(NUM_ACTIONS), np.full(NUM_ACTIONS,
-                                                                         ACTION_LABEL_Y)]), (n, 1))
-    labels, label_colors = [], []
+def action_labels(step_marks: list[list[list[str]]]) -> tuple[list[str], list[palette.Rgb]]:
+    """The N x 5 labels under the groups (the action's name, then its marks) and their colours
+    (red if unsafe, orange if the replay chose it, else the axis colour), step by step."""
+    labels: list[str] = []
+    colors: list[palette.Rgb] = []
     for row_marks in step_marks:
         for action, tags in enumerate(row_marks):
             labels.append(ACTION_NAMES[action] + ("\n" + " · ".join(tags) if tags else ""))
-            label_colors.append(palette.UNSAFE if "unsafe" in tags else
+            colors.append(palette.UNSAFE if "unsafe" in tags else
                           palette.REPLAY if "replay" in tags else palette.AXIS)
+    return labels, colors
+
+
+def log_actions(rec: rr.RecordingStream, times: list[rr.TimeColumn], replay: Replay,
+                step_marks: list[list[list[str]]] | None = None) -> None:
+    """/decision/actions: each group's action name with its marks (red if unsafe, orange if the
+    replay chose it), and the frames around the logged and the chosen action.
+
+    Args:
+        step_marks: :func:`marks` of the replay, if already computed.
+    """
+    step_marks = marks(replay) if step_marks is None else step_marks
+    n = len(step_marks)
+    positions = np.tile(np.column_stack([np.arange(NUM_ACTIONS), np.full(NUM_ACTIONS,
+                                                                         ACTION_LABEL_Y)]), (n, 1))
+    labels, label_colors = action_labels(step_marks)
     rec.log("/decision/actions", rr.Points2D.from_fields(radii=-0.5, show_labels=True),
             static=True)
     rec.send_columns("/decision/actions", indexes=times, columns=rr.Points2D.columns(
@@ -180,52 +201,93 @@ def _number(value: float, digits: int = 2) -> str:
     return "–" if not math.isfinite(value) else f"{value:.{digits}f}"
 
 
-def step_table(replay: Replay, row: int, where: str) -> str:
-    """The markdown table of one step: header (where, branch, beta, KL) and one line per action
+def _violated(terms: dict[str, NDArray[np.float64]], take: slice | NDArray[np.intp],
+              count: int) -> list[str]:
+    """The comma-joined short names of the terms each action of the ``count`` taken steps
+    violates (``""`` if none), in the terms' order, row-major (step, then action)."""
+    names = [_short(name) for name in terms]
+    if not names:
+        return [""] * (count * NUM_ACTIONS)
+    on = np.stack([np.asarray(values)[take] > 0 for values in terms.values()], axis=-1)
+    return [", ".join(name for name, hit in zip(names, hits, strict=True) if hit)
+            for hits in on.reshape(-1, len(names)).tolist()]
+
+
+def step_tables(replay: Replay, where: Sequence[str], rows: Sequence[int] | None = None,
+                step_marks: list[list[list[str]]] | None = None) -> list[str]:
+    """The markdown table of each step: header (where, branch, beta, KL) and one line per action
     with its logged and replayed probability, its norm cost and the constraints and norms it
     violates, by name (every term of the replay profile, in its order).
+
+    Every per-step quantity is computed once for all the steps, then each step's text is
+    formatted from it: the cost per step does not grow with the number of steps.
+
+    Args:
+        replay: the replay.
+        where: the steps' names, e.g. ``#41 · episode 2 step 21``, one per step of ``rows``.
+        rows: the steps' rows among the selected steps (all N by default).
+        step_marks: :func:`marks` of the same steps, if already computed.
+    """
+    columns, result, costs = replay.columns, replay.result, replay.costs
+    take = slice(None) if rows is None else np.asarray(rows, dtype=np.intp)
+    step_marks = marks(replay, rows) if step_marks is None else step_marks
+    logged = np.asarray(columns["action"], dtype=np.intp)[take].tolist()
+    chosen = np.argmax(np.asarray(result.probs)[take], axis=1).tolist()
+    branch = [Branch(int(b)).name for b in np.asarray(result.branch)[take].tolist()]
+    beta_logged = np.asarray(columns["beta"], dtype=np.float64)[take].tolist()
+    beta_new = np.asarray(result.beta, dtype=np.float64)[take].tolist()
+    kl_logged = np.asarray(columns["kl"], dtype=np.float64)[take].tolist()
+    kl_new = np.asarray(result.kl, dtype=np.float64)[take].tolist()
+    shaped = np.asarray(columns["probs_shaped"], dtype=np.float64)[take].tolist()
+    new = np.asarray(result.probs, dtype=np.float64)[take].tolist()
+    cost = np.asarray(costs.cost, dtype=np.float64)[take].tolist()
+    constraints = _violated(costs.constraints, take, len(logged))
+    norms = _violated(costs.norms, take, len(logged))
+    if not len(where) == len(logged) == len(step_marks):
+        raise ValueError(f"{len(where)} step names and {len(step_marks)} steps' marks for "
+                         f"{len(logged)} steps")
+    head = (f"| action | p shaped | p replay | φ | constraints ✗ | norms violated "
+            f"({LANE_CHANGE_SHORT} = {LANE_CHANGE_PREFIX}) |\n|---|---:|---:|---:|---|---|")
+    texts = []
+    for row, tags_of in enumerate(step_marks):
+        verdict = (f"**changed**: logged {ACTION_NAMES[logged[row]]} → replay "
+                   f"{ACTION_NAMES[chosen[row]]}" if logged[row] != chosen[row]
+                   else f"unchanged: {ACTION_NAMES[logged[row]]}")
+        lines = [
+            f"**{where[row]}** · branch **{branch[row]}** · {verdict}",
+            "",
+            f"β logged {_number(beta_logged[row])}, replay {_number(beta_new[row])} · KL logged "
+            f"{_number(kl_logged[row], 3)}, replay {_number(kl_new[row], 3)} nats",
+            "",
+            head,
+        ]
+        for action, tags in enumerate(tags_of):
+            cell = row * NUM_ACTIONS + action
+            name = ACTION_NAMES[action] + "".join(
+                f" ({tag})" for tag in tags if tag in ("logged", "replay"))
+            lines.append(f"| {name} | {shaped[row][action]:.2f} | {new[row][action]:.2f} | "
+                         f"{cost[row][action]:.2f} | "
+                         f"{'✗ ' + constraints[cell] if constraints[cell] else '–'} | "
+                         f"{norms[cell] or '–'} |")
+        texts.append("\n".join(lines))
+    return texts
+
+
+def step_table(replay: Replay, row: int, where: str) -> str:
+    """The markdown table of one step (:func:`step_tables` of that step alone).
 
     Args:
         replay: the replay.
         row: the step's row among the selected steps.
         where: the step's name, e.g. ``#41 · episode 2 step 21``.
     """
-    columns, result, costs = replay.columns, replay.result, replay.costs
-    logged = int(columns["action"][row])
-    chosen = int(np.argmax(result.probs[row]))
-    branch = Branch(int(np.asarray(result.branch)[row])).name
-    verdict = ("**changed**: logged " f"{ACTION_NAMES[logged]} → replay {ACTION_NAMES[chosen]}"
-               if logged != chosen else f"unchanged: {ACTION_NAMES[logged]}")
-    lines = [
-        f"**{where}** · branch **{branch}** · {verdict}",
-        "",
-        f"β logged {_number(float(columns['beta'][row]))}, replay "
-        f"{_number(float(np.asarray(result.beta)[row]))} · KL logged "
-        f"{_number(float(columns['kl'][row]), 3)}, replay "
-        f"{_number(float(np.asarray(result.kl)[row]), 3)} nats",
-        "",
-        f"| action | p shaped | p replay | φ | constraints ✗ | norms violated "
-        f"({LANE_CHANGE_SHORT} = {LANE_CHANGE_PREFIX}) |",
-        "|---|---:|---:|---:|---|---|",
-    ]
-    probs = distributions(replay)
-    for action, tags in enumerate(marks(replay)[row]):
-        constraints = [_short(name) for name, values in costs.constraints.items()
-                       if values[row, action] > 0]
-        norms = [_short(name) for name, values in costs.norms.items() if values[row, action] > 0]
-        name = ACTION_NAMES[action] + "".join(
-            f" ({tag})" for tag in tags if tag in ("logged", "replay"))
-        lines.append(f"| {name} | {probs['shaped'][row, action]:.2f} | "
-                     f"{probs['replay'][row, action]:.2f} | {costs.cost[row, action]:.2f} | "
-                     f"{'✗ ' + ', '.join(constraints) if constraints else '–'} | "
-                     f"{', '.join(norms) or '–'} |")
-    return "\n".join(lines)
+    return step_tables(replay, [where], rows=[row])[0]
 
 
 def log_table(rec: rr.RecordingStream, times: list[rr.TimeColumn], replay: Replay,
-              where: list[str]) -> None:
-    """/decision/table: :func:`step_table` of every step, as markdown."""
-    texts = [step_table(replay, row, where[row]) for row in range(len(where))]
+              where: list[str], step_marks: list[list[list[str]]] | None = None) -> None:
+    """/decision/table: :func:`step_tables` of every step, as markdown."""
+    texts = step_tables(replay, where, step_marks=step_marks)
     rec.send_columns("/decision/table", indexes=times, columns=rr.TextDocument.columns(
         text=texts, media_type=[rr.MediaType.MARKDOWN] * len(texts)))
 

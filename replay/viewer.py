@@ -159,6 +159,14 @@ def where(columns: Mapping[str, np.ndarray], row: int) -> str:
     return f"#{row} · episode {int(columns['episode'][row])} step {int(columns['step'][row])}"
 
 
+def step_names(columns: Mapping[str, np.ndarray]) -> list[str]:
+    """:func:`where` of every step, in one pass."""
+    episodes = np.asarray(columns["episode"]).tolist()
+    steps = np.asarray(columns["step"]).tolist()
+    return [f"#{row} · episode {int(e)} step {int(s)}"
+            for row, (e, s) in enumerate(zip(episodes, steps, strict=True))]
+
+
 # ----------------------------------------------------------------------------- time series
 def with_breaks(times: Timelines, starts: NDArray[np.intp],
                 values: np.ndarray) -> tuple[list[rr.TimeColumn], np.ndarray]:
@@ -411,9 +419,9 @@ def log_decision(rec: rr.RecordingStream, times: Timelines, replay: Replay) -> N
     indexes = times.columns()
     decision.log_axis(rec)
     decision.log_bars(rec, indexes, replay)
-    decision.log_actions(rec, indexes, replay)
-    decision.log_table(rec, indexes, replay,
-                       [where(replay.columns, row) for row in range(len(times.step))])
+    step_marks = decision.marks(replay)  # shared by the labels and the tables
+    decision.log_actions(rec, indexes, replay, step_marks)
+    decision.log_table(rec, indexes, replay, step_names(replay.columns), step_marks)
     decision.log_states(rec, indexes, replay)
 
 

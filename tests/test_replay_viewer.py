@@ -859,3 +859,42 @@ def test_partner_label_sits_under_its_frame_and_inside_the_view(store: ChunkStor
         (x, y), (label_x, label_y) = box[0], point[0]
         assert label_x == pytest.approx(min(x, far_end))
         assert label_y == pytest.approx(y + 0.5 * road.VEHICLE_WIDTH_M + road.PARTNER_LABEL_OFFSET_M)
+
+
+# ----------------------------------------------------------------------------- fast path
+@pytest.mark.parametrize("overrides", [{"delta": DELTA}, {"profile": "efficient", "delta": 2.0}])
+def test_batched_tables_and_labels_equal_the_per_step_reference(
+        recorded_log: Path, columns: dict[str, np.ndarray], overrides: dict[str, Any]) -> None:
+    """The tables and labels made for all steps at once equal the ones made from scratch for
+    each step alone (tests/replay_reference.py), including the step names."""
+    from replay_reference import reference_labels, reference_table
+
+    logged = logged_settings(read_log(recorded_log).metadata)
+    result = replay(columns, logged, override_settings(logged, **overrides))
+    n = len(columns["step"])
+    names = viewer.step_names(columns)
+    assert names == [viewer.where(columns, row) for row in range(n)]
+    tables = decision.step_tables(result, names)
+    assert tables == [reference_table(result, row, names[row]) for row in range(n)]
+    assert any("✗" in text for text in tables) and any("| IDLE (logged" in t for t in tables)
+    labels, _ = decision.action_labels(decision.marks(result))
+    assert labels == [label for row in range(n) for label in reference_labels(result, row)]
+    some = [n - 1, 0, n // 2]
+    assert decision.step_tables(result, [names[r] for r in some], rows=some) == \
+        [tables[r] for r in some]
+    assert decision.step_table(result, 3, names[3]) == tables[3]
+
+
+def test_saved_tables_and_labels_equal_the_per_step_reference(
+        store: ChunkStore, recorded_log: Path, columns: dict[str, np.ndarray]) -> None:
+    """What ``--save`` wrote is the per-step reference's text, step by step."""
+    from replay_reference import reference_labels, reference_table
+
+    logged = logged_settings(read_log(recorded_log).metadata)
+    result = replay(columns, logged, override_settings(logged, delta=DELTA))
+    texts = [row[0] for row in entity(store, "/decision/table")["TextDocument:text"]]
+    labels = entity(store, "/decision/actions")["Points2D:labels"]
+    assert len(texts) == len(labels) == len(columns["step"])
+    for row, (text, step_labels) in enumerate(zip(texts, labels, strict=True)):
+        assert text == reference_table(result, row, viewer.where(columns, row))
+        assert step_labels == reference_labels(result, row)
