@@ -125,17 +125,20 @@ def lane_markings(lanes_count: int, lane_width_m: float) -> tuple[np.ndarray, li
 
 def log_lanes(rec: rr.RecordingStream, times: list[rr.TimeColumn],
               columns: Mapping[str, np.ndarray]) -> None:
-    """/road/lanes: one strip per lane line at every step (the road may differ per step)."""
+    """/road/lanes: one strip per lane line at every step (the road may differ per step). Each
+    distinct road's markings are made once and repeated, as one array of strips."""
     lanes = np.asarray(columns["scene_lanes_count"], dtype=np.intp)
     widths = np.asarray(columns["scene_lane_width_m"], dtype=np.float64)
-    roads = [lane_markings(int(n), float(w)) for n, w in zip(lanes.tolist(), widths.tolist(),
-                                                              strict=True)]
+    roads, which = np.unique(np.column_stack([lanes, widths]), axis=0, return_inverse=True)
+    markings = [lane_markings(int(n), float(w)) for n, w in roads.tolist()]
+    road_of = which.ravel().tolist()
+    strips = (np.concatenate([markings[r][0] for r in road_of]) if road_of
+              else np.zeros((0, 2, 2)))
+    colors = [color for r in road_of for color in markings[r][1]]
+    radii = [radius for r in road_of for radius in markings[r][2]]
     rec.log("/road/lanes", rr.LineStrips2D.from_fields(draw_order=2.0), static=True)
     rec.send_columns("/road/lanes", indexes=times, columns=rr.LineStrips2D.columns(
-        strips=[strip for strips, _, _ in roads for strip in strips],
-        colors=[color for _, colors, _ in roads for color in colors],
-        radii=[radius for _, _, radii in roads for radius in radii],
-    ).partition(lanes + 1))
+        strips=strips, colors=colors, radii=radii).partition(lanes + 1))
 
 
 def log_scale(rec: rr.RecordingStream, lanes_count: int, lane_width_m: float) -> None:

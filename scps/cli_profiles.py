@@ -47,7 +47,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _check(file: str) -> int:
     """``scps profiles check FILE``: validate, import and run every term on the test scenes."""
-    from scps.profiles import load_profile
+    from pathlib import Path
+
+    from scps.profiles import load_profile, profile_file
     from scps.termcheck import check_profile_terms
 
     profile = load_profile(file)
@@ -56,7 +58,9 @@ def _check(file: str) -> int:
         for line in problems:
             print(f"scps profiles: error: {line}", file=sys.stderr)
         return 2
-    print(f"{file}: valid profile; every term ran cleanly on the built-in test scenes")
+    path = profile_file(file)
+    shown = file if path == Path(file) else f"{file} (the shipped example {path})"
+    print(f"{shown}: valid profile; every term ran cleanly on the built-in test scenes")
     print(HEADER)
     print(_row(profile))
     weights = ", ".join(f"{k}={v:g}" for k, v in profile.norm_weights.items())

@@ -62,6 +62,8 @@ from scps.terms import CustomTerm
 
 #: where the shipped profiles live
 PROFILES_DIR = shipped_path("scps", "data", "profiles")
+#: where the shipped example profiles live (found by bare file name, e.g. ``keep_right.toml``)
+EXAMPLES_DIR = shipped_path("scps", "examples")
 LANE_PREFERENCES: tuple[str, ...] = ("right", "left", "none")
 
 Kind = Literal["str", "number", "bool", "preference"]
@@ -376,12 +378,15 @@ def parse_profile(text: str, source: str = "<profile>", code_dir: str | None = N
     return Profile(**kwargs)
 
 
-def _resolve(name_or_path: str | os.PathLike[str]) -> Path:
-    """A shipped profile's file, or the given path."""
+def profile_file(name_or_path: str | os.PathLike[str]) -> Path:
+    """A shipped profile's file, or the given path; a bare file name that is not in the working
+    folder but is a shipped example's (``keep_right.toml``) is that example."""
     text = os.fspath(name_or_path)
-    if not isinstance(name_or_path, str) or "/" in text or os.sep in text \
-            or text.endswith(".toml"):
+    if not isinstance(name_or_path, str) or "/" in text or os.sep in text:
         return Path(text)
+    if text.endswith(".toml"):
+        example = EXAMPLES_DIR / text
+        return example if not Path(text).exists() and example.is_file() else Path(text)
     if text not in shipped_profiles():
         raise ProfileError(str(PROFILES_DIR), "", f"unknown profile {text!r}: shipped profiles "
                            f"are {shipped_profiles()}, or give the path of a .toml file",
@@ -397,7 +402,8 @@ def load_profile(name_or_path: str | os.PathLike[str]) -> Profile:
 
     Args:
         name_or_path: a name from :func:`shipped_profiles`, or a path (anything with a "/" or a
-            ".toml" suffix, or a ``PathLike``).
+            ".toml" suffix, or a ``PathLike``). A bare ``NAME.toml`` that is not in the working
+            folder names the shipped example ``scps/examples/NAME.toml`` if there is one.
 
     Returns:
         The validated :class:`Profile`.
@@ -406,7 +412,7 @@ def load_profile(name_or_path: str | os.PathLike[str]) -> Profile:
         ProfileError: unknown name, unreadable file or invalid profile.
         CostTermError: a custom term's module or function cannot be imported.
     """
-    path = _resolve(name_or_path)
+    path = profile_file(name_or_path)
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:

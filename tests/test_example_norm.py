@@ -12,7 +12,7 @@ from costs_reference import random_scenes, realistic_scenes, reference_neighbour
 from scps.cli import main
 from scps.costs import NORM_NAMES, action_context, evaluate
 from scps.examples.keep_right import keep_right
-from scps.profiles import load_profile
+from scps.profiles import load_profile, profile_file
 from scps.scene import SceneBatch, make_scene
 
 PROFILE = Path(str(resources.files("scps.examples") / "keep_right.toml"))
@@ -88,3 +88,28 @@ def test_bad_window_names_the_term(tmp_path: Path) -> None:
     path.write_text(text)
     with pytest.raises(ValueError, match=r"norm 'KeepRightNorm' .*overtake_window_m must be >= 0"):
         evaluate(realistic_scenes(np.random.default_rng(0), 3), load_profile(path))
+
+
+def test_the_documented_check_works_from_any_folder(capsys: pytest.CaptureFixture[str]) -> None:
+    """``scps profiles check keep_right.toml`` as docs/write-your-own-norm.md says, in a folder
+    without that file (the test runs in an empty one): the shipped example."""
+    assert not Path("keep_right.toml").exists()
+    assert profile_file("keep_right.toml") == PROFILE
+    assert load_profile("keep_right.toml") == load_profile(PROFILE)
+    assert main(["profiles", "check", "keep_right.toml"]) == 0
+    assert f"keep_right.toml (the shipped example {PROFILE}): valid profile" in \
+        capsys.readouterr().out
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "write-your-own-norm.md").read_text()
+    assert "scps profiles check keep_right.toml" in doc
+
+
+def test_a_local_file_of_the_same_name_comes_first(tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    text = PROFILE.read_text().replace('name = "cautious-keep-right"', 'name = "mine"')
+    assert 'name = "mine"' in text
+    (tmp_path / "keep_right.toml").write_text(text)
+    assert profile_file("keep_right.toml") == Path("keep_right.toml")
+    assert load_profile("keep_right.toml").name == "mine"
+    with pytest.raises(ValueError, match="cannot read profile"):
+        load_profile("no_such_example.toml")
