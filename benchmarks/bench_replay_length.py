@@ -122,7 +122,7 @@ def arm_serve_web(log: Path, out: Path, steps: int, episodes: int) -> float:
         delivered.append(True)
 
     grpc_port, web_port = free_port(), free_port()
-    sinks.wait_for_stop = stop_at_once  # type: ignore[assignment]
+    sinks.wait_for_stop = stop_at_once
     try:
         elapsed = run_cli(["replay", str(log), "--serve-web", "--grpc-port", str(grpc_port),
                            "--web-port", str(web_port)])
@@ -171,7 +171,8 @@ def report(name: str, lengths: list[int], steps: dict[int, int], wall: dict[int,
                       for n in lengths)
     first, last = lengths[0], lengths[-1]
     ratio = per_step[last] / per_step[first]
-    marginal = [(wall[b] - wall[a]) / (steps[b] - steps[a]) for a, b in zip(lengths, lengths[1:])]
+    marginal = [(wall[b] - wall[a]) / (steps[b] - steps[a]) for a, b in
+                zip(lengths[:-1], lengths[1:], strict=True)]
     print(f"{name}: {cells}; per step {last} ep / {first} ep = {ratio:.2f}x (goal <= "
           f"{GOAL_RATIO}: {'met' if ratio <= GOAL_RATIO else 'NOT met'}); marginal ms/step "
           + " -> ".join(f"{1e3 * m:.3f}" for m in marginal))

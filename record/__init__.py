@@ -10,6 +10,7 @@ The Python API for your own loop (imported lazily, so ``import record.runner.con
 * :class:`LogRecorder` — log any loop to an SCPS log (Gymnasium wrapper).
 * :class:`BatchHighwayVectorEnv` / :class:`BatchHighwayVecEnv` — N highway environments in one
   batch simulator, as a Gymnasium ``VectorEnv`` / an SB3 ``VecEnv`` (docs/vector-envs.md).
+* :data:`DEFAULT_MODEL` — the shipped DQN's zip (``record/data/models/highway_dqn/model.zip``).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ _EXPORTS = {
     "LogRecorder": "record.runner.wrappers",
     "BatchHighwayVectorEnv": "record.sim.vector",
     "BatchHighwayVecEnv": "record.sim.vecenv",
+    "DEFAULT_MODEL": "record.runner.config",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -118,50 +118,72 @@ def log_bars(rec: rr.RecordingStream, times: list[rr.TimeColumn], replay: Replay
             centers=centers, half_sizes=drawn, radii=radius).partition(np.full(n, NUM_ACTIONS)))
 
 
-def marks(replay: Replay, rows: Sequence[int] | None = None) -> list[list[list[str]]]:
-    """(N, 5) lists of each action's marks: ``logged``, ``replay``, ``base max``, ``unsafe``
-    (one pass over the steps).
+#: an action's marks, in the order they are shown; bit ``i`` of a mark code is ``MARKS[i]``
+MARKS: tuple[str, ...] = ("logged", "replay", "base max", "unsafe")
+MarkCodes = NDArray[np.intp]
+
+
+def _take(rows: Sequence[int] | None) -> slice | NDArray[np.intp]:
+    """An index of the given rows (all rows for None)."""
+    return slice(None) if rows is None else np.asarray(rows, dtype=np.intp)
+
+
+def mark_codes(replay: Replay, rows: Sequence[int] | None = None) -> MarkCodes:
+    """(N, 5) each action's marks as bits of :data:`MARKS`: the logged action, the replay's
+    choice (arg-max), the base policy's arg-max, and ``unsafe`` (violation > 0).
 
     Args:
         replay: the replay.
         rows: the steps to mark (all N by default).
     """
-    take = slice(None) if rows is None else np.asarray(rows, dtype=np.intp)
-    logged = np.asarray(replay.columns["action"], dtype=np.intp)[take].tolist()
-    chosen = np.argmax(np.asarray(replay.result.probs)[take], axis=1).tolist()
-    base_max = np.argmax(np.asarray(replay.columns["probs_base"])[take], axis=1).tolist()
-    unsafe = (np.asarray(replay.costs.violation)[take] > 0).tolist()
-    return [[[mark for mark, on in (("logged", logged[row] == a), ("replay", chosen[row] == a),
-                                    ("base max", base_max[row] == a), ("unsafe", unsafe[row][a]))
-              if on] for a in range(NUM_ACTIONS)] for row in range(len(logged))]
+    take = _take(rows)
+    actions = np.arange(NUM_ACTIONS)
+    logged = np.asarray(replay.columns["action"], dtype=np.intp)[take]
+    chosen = np.argmax(np.asarray(replay.result.probs)[take], axis=1)
+    base_max = np.argmax(np.asarray(replay.columns["probs_base"])[take], axis=1)
+    unsafe = np.asarray(replay.costs.violation)[take] > 0
+    bits = [logged[:, None] == actions, chosen[:, None] == actions,
+            base_max[:, None] == actions, unsafe]
+    return np.asarray(sum(on.astype(np.intp) << i for i, on in enumerate(bits)), dtype=np.intp)
 
 
-def action_labels(step_marks: list[list[list[str]]]) -> tuple[list[str], list[palette.Rgb]]:
-    """The N x 5 labels under the groups (the action's name, then its marks) and their colours
-    (red if unsafe, orange if the replay chose it, else the axis colour), step by step."""
-    labels: list[str] = []
-    colors: list[palette.Rgb] = []
-    for row_marks in step_marks:
-        for action, tags in enumerate(row_marks):
-            labels.append(ACTION_NAMES[action] + ("\n" + " · ".join(tags) if tags else ""))
-            colors.append(palette.UNSAFE if "unsafe" in tags else
-                          palette.REPLAY if "replay" in tags else palette.AXIS)
-    return labels, colors
+def marks_of(code: int) -> list[str]:
+    """The names of the marks of one mark code, in :data:`MARKS` order."""
+    return [mark for i, mark in enumerate(MARKS) if code >> i & 1]
+
+
+def _per_cell(texts: list[list[str]], codes: MarkCodes) -> list[str]:
+    """``texts[action][code]`` of every cell of (N, 5) mark codes, row-major: a lookup, so no
+    Python object is made per cell."""
+    table = np.empty((NUM_ACTIONS, 1 << len(MARKS)), dtype=object)
+    table[:] = texts
+    return list(table[np.broadcast_to(np.arange(NUM_ACTIONS), codes.shape), codes].ravel())
+
+
+def action_labels(codes: MarkCodes) -> tuple[list[str], NDArray[np.uint8]]:
+    """The N x 5 labels under the groups (the action's name, then its marks) and their (N x 5, 3)
+    RGB colours (red if unsafe, orange if the replay chose it, else the axis colour), row-major."""
+    labels = [[ACTION_NAMES[action] + ("\n" + " · ".join(marks_of(code)) if code else "")
+               for code in range(1 << len(MARKS))] for action in range(NUM_ACTIONS)]
+    unsafe, chosen = 1 << MARKS.index("unsafe"), 1 << MARKS.index("replay")
+    colors = np.where((codes & unsafe)[..., None] > 0, palette.UNSAFE,
+                      np.where((codes & chosen)[..., None] > 0, palette.REPLAY, palette.AXIS))
+    return _per_cell(labels, codes), colors.reshape(-1, 3).astype(np.uint8)
 
 
 def log_actions(rec: rr.RecordingStream, times: list[rr.TimeColumn], replay: Replay,
-                step_marks: list[list[list[str]]] | None = None) -> None:
+                codes: MarkCodes | None = None) -> None:
     """/decision/actions: each group's action name with its marks (red if unsafe, orange if the
     replay chose it), and the frames around the logged and the chosen action.
 
     Args:
-        step_marks: :func:`marks` of the replay, if already computed.
+        codes: :func:`mark_codes` of the replay, if already computed.
     """
-    step_marks = marks(replay) if step_marks is None else step_marks
-    n = len(step_marks)
+    codes = mark_codes(replay) if codes is None else codes
+    n = len(codes)
     positions = np.tile(np.column_stack([np.arange(NUM_ACTIONS), np.full(NUM_ACTIONS,
                                                                          ACTION_LABEL_Y)]), (n, 1))
-    labels, label_colors = action_labels(step_marks)
+    labels, label_colors = action_labels(codes)
     rec.log("/decision/actions", rr.Points2D.from_fields(radii=-0.5, show_labels=True),
             static=True)
     rec.send_columns("/decision/actions", indexes=times, columns=rr.Points2D.columns(
@@ -204,69 +226,75 @@ def _number(value: float, digits: int = 2) -> str:
 def _violated(terms: dict[str, NDArray[np.float64]], take: slice | NDArray[np.intp],
               count: int) -> list[str]:
     """The comma-joined short names of the terms each action of the ``count`` taken steps
-    violates (``""`` if none), in the terms' order, row-major (step, then action)."""
+    violates (``""`` if none), in the terms' order, row-major (step, then action). Each distinct
+    set of violated terms is joined once."""
     names = [_short(name) for name in terms]
     if not names:
         return [""] * (count * NUM_ACTIONS)
-    on = np.stack([np.asarray(values)[take] > 0 for values in terms.values()], axis=-1)
-    return [", ".join(name for name, hit in zip(names, hits, strict=True) if hit)
-            for hits in on.reshape(-1, len(names)).tolist()]
+    hits = np.stack([np.asarray(values)[take] > 0 for values in terms.values()],
+                    axis=-1).reshape(-1, len(names))
+    patterns, which = np.unique(hits, axis=0, return_inverse=True)
+    texts = np.array([", ".join(n for n, hit in zip(names, row, strict=True) if hit)
+                      for row in patterns.tolist()], dtype=object)
+    return list(texts[which.ravel()])
 
 
 def step_tables(replay: Replay, where: Sequence[str], rows: Sequence[int] | None = None,
-                step_marks: list[list[list[str]]] | None = None) -> list[str]:
+                codes: MarkCodes | None = None) -> list[str]:
     """The markdown table of each step: header (where, branch, beta, KL) and one line per action
     with its logged and replayed probability, its norm cost and the constraints and norms it
     violates, by name (every term of the replay profile, in its order).
 
-    Every per-step quantity is computed once for all the steps, then each step's text is
-    formatted from it: the cost per step does not grow with the number of steps.
+    Every per-step quantity is computed once for all the steps, as flat lists (no Python
+    container per step, which would make the garbage collector's work grow with the log), then
+    each step's text is formatted from them: the cost per step does not grow with the steps.
 
     Args:
         replay: the replay.
         where: the steps' names, e.g. ``#41 · episode 2 step 21``, one per step of ``rows``.
         rows: the steps' rows among the selected steps (all N by default).
-        step_marks: :func:`marks` of the same steps, if already computed.
+        codes: :func:`mark_codes` of the same steps, if already computed.
     """
     columns, result, costs = replay.columns, replay.result, replay.costs
-    take = slice(None) if rows is None else np.asarray(rows, dtype=np.intp)
-    step_marks = marks(replay, rows) if step_marks is None else step_marks
+    take = _take(rows)
+    codes = mark_codes(replay, rows) if codes is None else codes
+    n = len(codes)
+    if len(where) != n:
+        raise ValueError(f"{len(where)} step names for {n} steps")
     logged = np.asarray(columns["action"], dtype=np.intp)[take].tolist()
     chosen = np.argmax(np.asarray(result.probs)[take], axis=1).tolist()
-    branch = [Branch(int(b)).name for b in np.asarray(result.branch)[take].tolist()]
+    branch = {int(b): b.name for b in Branch}
+    branches = np.asarray(result.branch, dtype=np.intp)[take].tolist()
     beta_logged = np.asarray(columns["beta"], dtype=np.float64)[take].tolist()
     beta_new = np.asarray(result.beta, dtype=np.float64)[take].tolist()
     kl_logged = np.asarray(columns["kl"], dtype=np.float64)[take].tolist()
     kl_new = np.asarray(result.kl, dtype=np.float64)[take].tolist()
-    shaped = np.asarray(columns["probs_shaped"], dtype=np.float64)[take].tolist()
-    new = np.asarray(result.probs, dtype=np.float64)[take].tolist()
-    cost = np.asarray(costs.cost, dtype=np.float64)[take].tolist()
-    constraints = _violated(costs.constraints, take, len(logged))
-    norms = _violated(costs.norms, take, len(logged))
-    if not len(where) == len(logged) == len(step_marks):
-        raise ValueError(f"{len(where)} step names and {len(step_marks)} steps' marks for "
-                         f"{len(logged)} steps")
+    shaped = np.asarray(columns["probs_shaped"], dtype=np.float64)[take].ravel().tolist()
+    new = np.asarray(result.probs, dtype=np.float64)[take].ravel().tolist()
+    cost = np.asarray(costs.cost, dtype=np.float64)[take].ravel().tolist()
+    constraints = _violated(costs.constraints, take, n)
+    norms = _violated(costs.norms, take, n)
+    names = _per_cell([[ACTION_NAMES[action] + "".join(
+        f" ({tag})" for tag in marks_of(code) if tag in ("logged", "replay"))
+        for code in range(1 << len(MARKS))] for action in range(NUM_ACTIONS)], codes)
     head = (f"| action | p shaped | p replay | φ | constraints ✗ | norms violated "
             f"({LANE_CHANGE_SHORT} = {LANE_CHANGE_PREFIX}) |\n|---|---:|---:|---:|---|---|")
     texts = []
-    for row, tags_of in enumerate(step_marks):
+    for row in range(n):
         verdict = (f"**changed**: logged {ACTION_NAMES[logged[row]]} → replay "
                    f"{ACTION_NAMES[chosen[row]]}" if logged[row] != chosen[row]
                    else f"unchanged: {ACTION_NAMES[logged[row]]}")
         lines = [
-            f"**{where[row]}** · branch **{branch[row]}** · {verdict}",
+            f"**{where[row]}** · branch **{branch[branches[row]]}** · {verdict}",
             "",
             f"β logged {_number(beta_logged[row])}, replay {_number(beta_new[row])} · KL logged "
             f"{_number(kl_logged[row], 3)}, replay {_number(kl_new[row], 3)} nats",
             "",
             head,
         ]
-        for action, tags in enumerate(tags_of):
-            cell = row * NUM_ACTIONS + action
-            name = ACTION_NAMES[action] + "".join(
-                f" ({tag})" for tag in tags if tag in ("logged", "replay"))
-            lines.append(f"| {name} | {shaped[row][action]:.2f} | {new[row][action]:.2f} | "
-                         f"{cost[row][action]:.2f} | "
+        for cell in range(row * NUM_ACTIONS, (row + 1) * NUM_ACTIONS):
+            lines.append(f"| {names[cell]} | {shaped[cell]:.2f} | {new[cell]:.2f} | "
+                         f"{cost[cell]:.2f} | "
                          f"{'✗ ' + constraints[cell] if constraints[cell] else '–'} | "
                          f"{norms[cell] or '–'} |")
         texts.append("\n".join(lines))
@@ -285,9 +313,9 @@ def step_table(replay: Replay, row: int, where: str) -> str:
 
 
 def log_table(rec: rr.RecordingStream, times: list[rr.TimeColumn], replay: Replay,
-              where: list[str], step_marks: list[list[list[str]]] | None = None) -> None:
+              where: list[str], codes: MarkCodes | None = None) -> None:
     """/decision/table: :func:`step_tables` of every step, as markdown."""
-    texts = step_tables(replay, where, step_marks=step_marks)
+    texts = step_tables(replay, where, codes=codes)
     rec.send_columns("/decision/table", indexes=times, columns=rr.TextDocument.columns(
         text=texts, media_type=[rr.MediaType.MARKDOWN] * len(texts)))
 

@@ -133,7 +133,7 @@ def log_lanes(rec: rr.RecordingStream, times: list[rr.TimeColumn],
     markings = [lane_markings(int(n), float(w)) for n, w in roads.tolist()]
     road_of = which.ravel().tolist()
     strips = (np.concatenate([markings[r][0] for r in road_of]) if road_of
-              else np.zeros((0, 2, 2)))
+              else np.zeros((0, 2, 2))).astype(np.float32)  # Rerun stores float32
     colors = [color for r in road_of for color in markings[r][1]]
     radii = [radius for r in road_of for radius in markings[r][2]]
     rec.log("/road/lanes", rr.LineStrips2D.from_fields(draw_order=2.0), static=True)

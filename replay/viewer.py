@@ -419,9 +419,9 @@ def log_decision(rec: rr.RecordingStream, times: Timelines, replay: Replay) -> N
     indexes = times.columns()
     decision.log_axis(rec)
     decision.log_bars(rec, indexes, replay)
-    step_marks = decision.marks(replay)  # shared by the labels and the tables
-    decision.log_actions(rec, indexes, replay, step_marks)
-    decision.log_table(rec, indexes, replay, step_names(replay.columns), step_marks)
+    codes = decision.mark_codes(replay)  # shared by the labels and the tables
+    decision.log_actions(rec, indexes, replay, codes)
+    decision.log_table(rec, indexes, replay, step_names(replay.columns), codes)
     decision.log_states(rec, indexes, replay)
 
 

@@ -5,7 +5,7 @@ Each step's text is computed from scratch for that step alone, with scalar index
 shared precomputation (the first version rebuilt every step's marks for each step, which made
 ``scps replay --save`` quadratic in the log's length). The tests check that the batched
 :func:`replay.decision.step_tables` and :func:`replay.decision.action_labels` give exactly these
-strings.
+strings and colours.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from record.logs import palette
 from replay.decision import LANE_CHANGE_PREFIX, LANE_CHANGE_SHORT, _short
 from replay.reshape import Replay
 from scps.costs import ACTION_NAMES, NUM_ACTIONS
@@ -35,6 +36,13 @@ def reference_labels(replay: Replay, row: int) -> list[str]:
     """The five action labels of one step under the bar chart (name, then the marks)."""
     return [ACTION_NAMES[action] + ("\n" + " · ".join(tags) if tags else "")
             for action, tags in enumerate(reference_marks(replay, row))]
+
+
+def reference_colors(replay: Replay, row: int) -> list[palette.Rgb]:
+    """The colours of the five labels: red if unsafe, orange if the replay chose it, else the
+    axis colour."""
+    return [palette.UNSAFE if "unsafe" in tags else palette.REPLAY if "replay" in tags
+            else palette.AXIS for tags in reference_marks(replay, row)]
 
 
 def _number(value: float, digits: int = 2) -> str:

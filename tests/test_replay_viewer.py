@@ -867,7 +867,7 @@ def test_batched_tables_and_labels_equal_the_per_step_reference(
         recorded_log: Path, columns: dict[str, np.ndarray], overrides: dict[str, Any]) -> None:
     """The tables and labels made for all steps at once equal the ones made from scratch for
     each step alone (tests/replay_reference.py), including the step names."""
-    from replay_reference import reference_labels, reference_table
+    from replay_reference import reference_colors, reference_labels, reference_marks, reference_table
 
     logged = logged_settings(read_log(recorded_log).metadata)
     result = replay(columns, logged, override_settings(logged, **overrides))
@@ -877,8 +877,13 @@ def test_batched_tables_and_labels_equal_the_per_step_reference(
     tables = decision.step_tables(result, names)
     assert tables == [reference_table(result, row, names[row]) for row in range(n)]
     assert any("✗" in text for text in tables) and any("| IDLE (logged" in t for t in tables)
-    labels, _ = decision.action_labels(decision.marks(result))
+    codes = decision.mark_codes(result)
+    assert [[decision.marks_of(c) for c in row] for row in codes.tolist()] == \
+        [reference_marks(result, row) for row in range(n)]
+    labels, colors = decision.action_labels(codes)
     assert labels == [label for row in range(n) for label in reference_labels(result, row)]
+    assert [tuple(c) for c in colors.tolist()] == \
+        [color for row in range(n) for color in reference_colors(result, row)]
     some = [n - 1, 0, n // 2]
     assert decision.step_tables(result, [names[r] for r in some], rows=some) == \
         [tables[r] for r in some]
