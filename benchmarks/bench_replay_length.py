@@ -132,9 +132,11 @@ def arm_serve_web(log: Path, out: Path, steps: int, episodes: int) -> float:
     return elapsed
 
 
-ARMS: dict[str, Callable[[Path, Path, int, int], float]] = {
-    "--save": arm_save, "--json": arm_json, f"--sweep {BUDGETS}": arm_sweep,
-    "--serve-web": arm_serve_web}
+#: arm name -> (the options it runs, the arm)
+ARMS: dict[str, tuple[str, Callable[[Path, Path, int, int], float]]] = {
+    "save": ("--save OUT.rrd", arm_save), "json": ("--json OUT.json", arm_json),
+    "sweep": (f"--sweep {BUDGETS} --json OUT.json", arm_sweep),
+    "serve-web": ("--serve-web (until the recording is delivered)", arm_serve_web)}
 
 
 def main() -> None:
@@ -144,10 +146,14 @@ def main() -> None:
     parser.add_argument("--episodes", default="10,100,1000", help="log lengths, episodes")
     parser.add_argument("--repeats", type=int, default=2, help="timed runs per arm and log")
     parser.add_argument("--workers", type=int, default=1, help="scps record --workers")
-    parser.add_argument("--arms", default=",".join(ARMS), help="arms to run (comma-separated)")
+    parser.add_argument("--arms", default=",".join(ARMS), help=f"arms to run, of {','.join(ARMS)}")
     args = parser.parse_args()
     lengths = [int(e) for e in args.episodes.split(",")]
-    arms = {name: ARMS[name] for name in ARMS if name in args.arms.split(",")}
+    chosen = args.arms.split(",")
+    unknown = sorted(set(chosen) - set(ARMS))
+    if unknown:
+        parser.error(f"unknown arm(s) {', '.join(unknown)}; choose from {', '.join(ARMS)}")
+    arms = {ARMS[name][0]: ARMS[name][1] for name in ARMS if name in chosen}
     with tempfile.TemporaryDirectory() as tmp:
         work = args.work or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
