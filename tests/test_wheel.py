@@ -47,11 +47,26 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for package in PACKAGES:
         shutil.copytree(ROOT / package, source / package,
                         ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "checkpoints"))
+    before = set(source.rglob("*"))
     out = tmp_path_factory.mktemp("dist")
     _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
           "--quiet", "--wheel-dir", str(out), str(source)], cwd=out, env=dict(os.environ))
     (built,) = out.glob("scps-*.whl")
+    left = sorted({p.relative_to(source).parts[0] for p in set(source.rglob("*")) - before})
+    _check_build_leftovers(left)
+    for name in left:  # clean what the build left where it ran, as README says
+        shutil.rmtree(source / name)
     return built
+
+
+def _check_build_leftovers(left: list[str]) -> None:
+    """What ``pip wheel .`` leaves in the folder it builds in (setuptools' ``build/`` and
+    ``*.egg-info``) is what README says and what .gitignore ignores."""
+    assert "build" in left, left
+    assert all(name == "build" or name.endswith(".egg-info") for name in left), left
+    ignored = (ROOT / ".gitignore").read_text().splitlines()
+    assert "build/" in ignored and "*.egg-info/" in ignored
+    assert "leaves `build/`" in (ROOT / "README.md").read_text()
 
 
 def test_wheel_holds_the_data_licence_and_version(wheel: Path) -> None:
