@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.container import BarContainer
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
@@ -194,6 +195,8 @@ def kl_sweep_inputs(analysis: Analysis, *, env: str = "in-distribution",
 # ----------------------------------------------------------------------------- cost breakdown
 #: hatch of a re-costed stand-in's bar, and its mark after the label
 STAND_IN_HATCH, STAND_IN_MARK = "///", " †"
+#: height of one line of the breakdown's legend at its font size, inches
+LEGEND_LINE_IN = 0.19
 
 
 def plot_cost_breakdown(analysis: Analysis, configs: Sequence[str]) -> tuple[Figure, Axes]:
@@ -211,13 +214,17 @@ def plot_cost_breakdown(analysis: Analysis, configs: Sequence[str]) -> tuple[Fig
     Returns:
         (fig, ax): one bar container per norm, len(configs) bars each.
     """
-    fig, ax = _figure(width=8.0, height=1.4 + 0.28 * len(configs))
-    y = np.arange(len(configs))
-    left = np.zeros(len(configs))
     stand_in = np.array([isinstance(analysis.configs.at[c, "recosted_from"], str)
                          for c in configs])
     custom = [c[len("weight_"):] for c in custom_norm_weights(analysis.configs)]
-    for norm in (*NORM_NAMES, *custom):
+    norms = (*NORM_NAMES, *custom)
+    legend_lines = len(norms) + (2 if stand_in.any() else 0)
+    # the legend stands right of the bars, never on them: the figure is tall enough for it
+    fig, ax = _figure(width=10.0, height=max(1.4 + 0.28 * len(configs),
+                                              0.9 + LEGEND_LINE_IN * legend_lines))
+    y = np.arange(len(configs))
+    left = np.zeros(len(configs))
+    for norm in norms:
         weights = analysis.configs.loc[list(configs), f"weight_{norm}"].to_numpy(dtype=float)
         rates = np.array([analysis.stat(c, f"violations_per_hour_{norm}") for c in configs])
         width = np.nan_to_num(weights * rates) * COST_RATE.scale
@@ -233,14 +240,18 @@ def plot_cost_breakdown(analysis: Analysis, configs: Sequence[str]) -> tuple[Fig
     ax.invert_yaxis()
     ax.set_xlabel(COST_RATE.header)
     ax.set_title("Norm violation cost by norm")
-    handles, names = ax.get_legend_handles_labels()
+    # one plain patch per norm: the bars' own patches are hatched where a stand-in comes first
+    bars = [c for c in ax.containers if isinstance(c, BarContainer)]
+    handles: list[Any] = [Patch(facecolor=b.patches[0].get_facecolor()) for b in bars]
+    names = [str(b.get_label()) for b in bars]
     if stand_in.any():
         sources = sorted({str(analysis.configs.at[c, "recosted_from"])
                           for c, hatched in zip(configs, stand_in, strict=True) if hatched})
         handles.append(Patch(facecolor="lightgrey", edgecolor="white", hatch=STAND_IN_HATCH))
         names.append(f"† re-costed stand-in ({', '.join(sources)} runs,\ncosts of the profile "
                      "shown)")
-    ax.legend(handles, names, loc="center right", fontsize=8)
+    ax.legend(handles, names, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
+              fontsize=8)
     return fig, ax
 
 

@@ -240,6 +240,26 @@ def test_cost_breakdown_stacks_to_the_cost_rate(grid: Analysis, tmp_path: Path) 
     assert paths[0].read_bytes()[:4] == b"\x89PNG" and paths[1].read_bytes()[:4] == b"%PDF"
 
 
+@pytest.mark.parametrize("count", [1, 2, 3, 12])
+def test_cost_breakdown_legend_covers_neither_bars_nor_title(grid: Analysis, tmp_path: Path,
+                                                             count: int) -> None:
+    """With one, two or many configurations (and a stand-in's two-line legend entry), the drawn
+    legend lies outside the axes and clear of the title and the tick labels."""
+    every = figures.breakdown_inputs(grid)
+    stand_in = next(c for c in every if isinstance(grid.configs.at[c, "recosted_from"], str))
+    configs = list(dict.fromkeys([stand_in, *every]))[:count]
+    fig, ax = figures.plot_cost_breakdown(grid, configs)
+    figures.save(fig, tmp_path, f"breakdown{count}")  # draws the figure
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    legend = ax.get_legend().get_window_extent(renderer)
+    figure_box = fig.bbox
+    assert not legend.overlaps(ax.get_window_extent(renderer))
+    assert not legend.overlaps(ax.title.get_window_extent(renderer))
+    assert all(not legend.overlaps(t.get_window_extent(renderer)) for t in ax.get_yticklabels())
+    assert figure_box.x0 <= legend.x0 and legend.x1 <= figure_box.x1
+    assert figure_box.y0 <= legend.y0 and legend.y1 <= figure_box.y1  # nothing cut off
+
+
 # ----------------------------------------------------------------------------- JSON
 def test_json_report_contract(grid: Analysis) -> None:
     report = to_json_dict(grid, load_paper())
