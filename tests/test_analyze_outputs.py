@@ -251,7 +251,9 @@ def test_cost_breakdown_legend_covers_neither_bars_nor_title(grid: Analysis, tmp
     fig, ax = figures.plot_cost_breakdown(grid, configs)
     figures.save(fig, tmp_path, f"breakdown{count}")  # draws the figure
     renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
-    legend = ax.get_legend().get_window_extent(renderer)
+    box = ax.get_legend()
+    assert box is not None
+    legend = box.get_window_extent(renderer)
     figure_box = fig.bbox
     assert not legend.overlaps(ax.get_window_extent(renderer))
     assert not legend.overlaps(ax.title.get_window_extent(renderer))
