@@ -54,7 +54,7 @@ from record.logs import metadata as run_metadata
 from record.logs.logfile import LogError
 from record.logs.logread import RawLog, completeness_note, find_logs, read_log
 from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS, SCENE_COLUMNS, Kind, fields_of
-from record.runner.config import ConfigKey
+from record.runner.config import ConfigKey, model_suffix
 from record.sim.envs import NAMED_ENVS
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, NORM_NAMES, custom_term_names
 from scps.errors import ScpsError
@@ -537,7 +537,8 @@ class ConfigId:
 
     Attributes:
         key: the configuration.
-        model_sha256: the model, where runs of the key used several (else None).
+        model_sha256: the model, where it is not the shipped DQN or runs of the key used several
+            (else None).
         base_seed: the base seed, where runs of the key used several (else None).
     """
 
@@ -546,9 +547,10 @@ class ConfigId:
     base_seed: int | None = None
 
     def label(self) -> str:
-        """The ``config`` column: the key's slug, ``__model<sha8>`` / ``__seed<base>`` appended
-        where set (a name only, never parsed)."""
-        model = f"__model{self.model_sha256[:8]}" if self.model_sha256 is not None else ""
+        """The ``config`` column: the key's slug, ``__model<sha8>`` appended for a model other
+        than the shipped DQN (``record.runner.config.model_suffix``, the recorder's folder
+        rule) and ``__seed<base>`` where set (a name only, never parsed)."""
+        model = model_suffix(self.model_sha256)
         seed = f"__seed{self.base_seed}" if self.base_seed is not None else ""
         return self.key.slug() + model + seed
 
@@ -569,7 +571,8 @@ def config_ids(infos: Sequence[RunInfo]) -> list[ConfigId]:
         models.setdefault(info.key, set()).add(info.model_sha256)
         seeds.setdefault(info.key, set()).add(info.base_seed)
     ids = [ConfigId(info.key,
-                    info.model_sha256 if len(models[info.key]) > 1 else None,
+                    info.model_sha256 if len(models[info.key]) > 1 or
+                    model_suffix(info.model_sha256) else None,
                     info.base_seed if len(seeds[info.key]) > 1 else None) for info in infos]
     seen: dict[tuple[ConfigId, int], Path] = {}
     for config, info in zip(ids, infos, strict=True):

@@ -23,6 +23,7 @@ import numpy.typing as npt
 from record.logs import schema
 from record.logs.logfile import EpisodeRecord, LogWriter
 from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS
+from record.runner.config import shipped_model_sha256
 from record.sim.scenes import ego_lanes, scenes_from_columns
 from scps.costs import ACTION_NAMES, CONSTRAINT_NAMES, CostBreakdown, evaluate, front_ttc_s
 from scps.profiles import Profile, load_profile
@@ -30,7 +31,9 @@ from scps.profiles import Profile, load_profile
 VEHICLE_LENGTH_M = 5.0
 LANE_WIDTH_M = 4.0
 TARGET_SPEEDS_MPS = (20.0, 25.0, 30.0)
-SYNTHETIC_MODEL_SHA256 = "0" * 64
+#: synthetic runs claim the shipped DQN, so their configuration names are the paper's ones
+#: (``record.runner.config.model_suffix``: any other model adds ``__model<sha8>``)
+SYNTHETIC_MODEL_SHA256 = shipped_model_sha256()
 
 
 def run_metadata(*, method: str = "unsupervised", profile: str = "cautious",

@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 from log_reference import iter_steps
 
-from record.runner.config import RunConfig, Task, task_path
+from record.logs.hashing import sha256_file
+from record.runner.config import RunConfig, Task, model_suffix, task_path
 from record.runner.run import run_tasks
 
 EXPECTED_TABLE_FILES = {f"table{n}.{ext}" for n in (2, 3, 5) for ext in ("md", "csv", "tex")}
@@ -37,21 +38,27 @@ def logs(tmp_path_factory: pytest.TempPathFactory, tiny_model: Path, short_env: 
     return root
 
 
-def test_end_to_end(logs: Path, tmp_path: Path) -> None:
+def test_end_to_end(logs: Path, tmp_path: Path, tiny_model: Path) -> None:
     out = tmp_path / "out"
     result = analyze(logs, "--json", out / "report.json", "--tables", out / "tables",
                      "--figures", out / "figures", "--paper", "--profile", "efficient",
                      "--env-in", "short")
     assert result.returncode == 0, result.stderr
-    assert "short__unsupervised__cautious" in result.stdout
-    assert "short__unsupervised__efficient (re-costed from cautious)" in result.stdout
+    model = model_suffix(sha256_file(tiny_model))  # not the shipped DQN: named by its digest
+    assert model == f"__model{sha256_file(tiny_model)[:8]}"
+    assert f"short__unsupervised__cautious{model}" in result.stdout
+    assert f"short__unsupervised__efficient{model} (re-costed from cautious)" in result.stdout
+    # the recorder's folders carry the names analyze labels the configurations by
+    assert {p.name for p in logs.iterdir()} == {f"short__unsupervised__cautious{model}",
+                                               f"short__adaptive__cautious__delta0.1{model}"}
     written = {p.name for p in (out / "tables").iterdir()}
     assert written == EXPECTED_TABLE_FILES | {"metrics.csv", "claims.md", "claims.csv"}
     assert {p.name for p in (out / "figures").iterdir()} == EXPECTED_FIGURES
     table2 = (out / "tables" / "table2.md").read_text()
     assert "| Unsupervised |" in table2 and "33.07 ± 2.62" in table2
     report = json.loads((out / "report.json").read_text())
-    entries = {c["config"]: c for c in report["configurations"]}
+    entries = {c["config"].removesuffix(model): c for c in report["configurations"]}
+    assert all(c["config"].endswith(model) for c in report["configurations"])
     assert set(entries) == {"short__unsupervised__cautious", "short__unsupervised__efficient",
                             "short__adaptive__cautious__delta0.1"}
     adaptive = entries["short__adaptive__cautious__delta0.1"]
@@ -59,7 +66,7 @@ def test_end_to_end(logs: Path, tmp_path: Path) -> None:
     for metric in ("collision_rate_per_hour", "cost_rate_per_hour", "speed_mps"):
         assert {"mean", "sem", "ci95"} <= set(adaptive[metric])
     assert adaptive["recost"]["profile"] == "efficient"
-    assert adaptive["paired_vs_unsupervised"]["baseline"] == "short__unsupervised__cautious"
+    assert adaptive["paired_vs_unsupervised"]["baseline"] == f"short__unsupervised__cautious{model}"
     assert report["inputs"]["runs"] == 4 and report["inputs"]["incomplete_episodes"] == 0
 
 

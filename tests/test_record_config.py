@@ -73,6 +73,40 @@ def test_slugs_and_layout(tmp_path: Path) -> None:
     assert task_path(tmp_path, config, 3) == tmp_path / config.slug() / "exp3.mcap"
 
 
+def test_folder_names_follow_the_profile_name_and_the_model_digest(tmp_path: Path) -> None:
+    """One rule for folders and analyze's labels: a profile file by its ``name`` (what the log's
+    metadata records), any model but the shipped DQN by its digest."""
+    from analyze.load import RunInfo, config_ids
+    from record.logs.hashing import sha256_file
+    from record.runner.config import DEFAULT_MODEL, model_suffix, shipped_model_sha256
+    from record.runner.run import metadata_record
+    from scps.profiles import load_profile
+
+    mine = tmp_path / "mine.toml"
+    mine.write_text((Path(__file__).parents[1] / "scps/data/profiles/cautious.toml").read_text()
+                    .replace('name = "cautious"', 'name = "cautious-mine"'))
+    assert load_profile(mine).name == "cautious-mine"
+    other = tmp_path / "trained.zip"
+    other.write_bytes(DEFAULT_MODEL.read_bytes() + b"another model")
+    digest = sha256_file(other)
+    assert model_suffix(shipped_model_sha256()) == "" and model_suffix(None) == ""
+    assert model_suffix(digest) == f"__model{digest[:8]}"
+    for config, model_sha256, expected in [
+            (RunConfig(profile=str(mine)), shipped_model_sha256(),
+             "in-distribution__adaptive__cautious-mine__delta0.1"),
+            (RunConfig(model=other), digest, f"in-distribution__adaptive__cautious__delta0.1"
+                                             f"__model{digest[:8]}"),
+            (RunConfig(model=DEFAULT_MODEL), shipped_model_sha256(),
+             "in-distribution__adaptive__cautious__delta0.1")]:
+        assert config.slug() == expected
+        metadata = metadata_record(config, 0, model_sha256, profile=load_profile(config.profile),
+                                   env_name="in-distribution", env_config={}, agent="DQN")
+        info = RunInfo.from_metadata(tmp_path / "exp0.mcap", metadata)
+        assert config_ids([info])[0].label() == expected
+    missing = RunConfig(profile=str(tmp_path / "gone.toml"))
+    assert missing.slug() == "in-distribution__adaptive__gone__delta0.1"  # refused later
+
+
 @pytest.mark.parametrize(("changes", "message"), [
     ({"method": "magic"}, "method: unknown method 'magic'; choose one of unsupervised, "),
     ({"delta": -1.0}, "delta must be a finite number > 0, got -1.0"),

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 from dataclasses import asdict, dataclass, replace
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from record.logs.hashing import sha256_file
 from scps.errors import FieldError
 from scps.resources import shipped_path
 from scps.shaping import METHODS
@@ -16,6 +19,36 @@ from scps.shaping import METHODS
 DEFAULT_MODEL = shipped_path("record", "data", "models", "highway_dqn", "model.zip")
 #: the authors' base seed: episode seed = (239 * 10 + experiment) * 1000 + episode
 AUTHORS_BASE_SEED = 239
+
+
+@lru_cache(maxsize=1)
+def shipped_model_sha256() -> str:
+    """sha256 of the shipped DQN's zip (:data:`DEFAULT_MODEL`)."""
+    return sha256_file(DEFAULT_MODEL)
+
+
+def model_suffix(model_sha256: str | None) -> str:
+    """The part of a configuration's name that tells its agent: ``__model<first 8 hex digits of
+    its sha256>`` for any agent but the shipped DQN, "" for the shipped DQN (and for an agent
+    without a digest). One rule for the recorder's folders and ``analyze``'s labels, so that a
+    model from ``scps train`` never shares the shipped model's name."""
+    if not model_sha256 or model_sha256 == shipped_model_sha256():
+        return ""
+    return f"__model{model_sha256[:8]}"
+
+
+def profile_label(profile: str) -> str:
+    """The name a profile goes by in configuration names: its ``name`` (what a log's metadata
+    records and ``analyze`` labels it by), read from a TOML file without importing anything;
+    the file's stem if the file cannot be read (recording then refuses it with the reason)."""
+    from scps.profiles import profile_file
+
+    try:
+        with profile_file(profile).open("rb") as handle:
+            name = tomllib.load(handle).get("name")
+    except (OSError, ValueError):
+        name = None
+    return name if isinstance(name, str) and name else Path(profile).stem
 
 
 #: the largest episode seed (seeds are stored as 64-bit integers and read as signed ones)
@@ -157,8 +190,13 @@ class RunConfig:
                             temperature=self.temperature, sample=self.sample)
 
     def slug(self) -> str:
-        """Directory name of this configuration (see docs/log-format.md, 'Layout')."""
-        return self.key().slug()
+        """Directory name of this configuration (see docs/log-format.md, 'Layout'): the key's
+        slug with the profile by its ``name`` (:func:`profile_label`), then
+        :func:`model_suffix` of the model zip (a ``--policy`` function: none)."""
+        named = replace(self.key(), profile=profile_label(self.profile))
+        digest = sha256_file(self.model) if not self.policy and Path(self.model).is_file() \
+            else None
+        return named.slug() + model_suffix(digest)
 
     def to_json(self) -> str:
         """Canonical JSON of the configuration (paths as strings).
