@@ -73,7 +73,8 @@ def test_slugs_and_layout(tmp_path: Path) -> None:
     assert task_path(tmp_path, config, 3) == tmp_path / config.slug() / "exp3.mcap"
 
 
-def test_folder_names_follow_the_profile_name_and_the_model_digest(tmp_path: Path) -> None:
+def test_folder_names_follow_the_profile_name_and_the_model_digest(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """One rule for folders and analyze's labels: a profile file by its ``name`` (what the log's
     metadata records), any model but the shipped DQN by its digest."""
     from analyze.load import RunInfo, config_ids
@@ -86,6 +87,9 @@ def test_folder_names_follow_the_profile_name_and_the_model_digest(tmp_path: Pat
     mine.write_text((Path(__file__).parents[1] / "scps/data/profiles/cautious.toml").read_text()
                     .replace('name = "cautious"', 'name = "cautious-mine"'))
     assert load_profile(mine).name == "cautious-mine"
+    policy = tmp_path / "folder_policy.py"
+    policy.write_text("import numpy as np\n\ndef act(obs):\n    return np.zeros(5)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
     other = tmp_path / "trained.zip"
     other.write_bytes(DEFAULT_MODEL.read_bytes() + b"another model")
     digest = sha256_file(other)
@@ -97,7 +101,9 @@ def test_folder_names_follow_the_profile_name_and_the_model_digest(tmp_path: Pat
             (RunConfig(model=other), digest, f"in-distribution__adaptive__cautious__delta0.1"
                                              f"__model{digest[:8]}"),
             (RunConfig(model=DEFAULT_MODEL), shipped_model_sha256(),
-             "in-distribution__adaptive__cautious__delta0.1")]:
+             "in-distribution__adaptive__cautious__delta0.1"),
+            (RunConfig(policy="folder_policy:act"), sha256_file(policy),
+             f"in-distribution__adaptive__cautious__delta0.1__model{sha256_file(policy)[:8]}")]:
         assert config.slug() == expected
         metadata = metadata_record(config, 0, model_sha256, profile=load_profile(config.profile),
                                    env_name="in-distribution", env_config={}, agent="DQN")

@@ -192,11 +192,19 @@ class RunConfig:
     def slug(self) -> str:
         """Directory name of this configuration (see docs/log-format.md, 'Layout'): the key's
         slug with the profile by its ``name`` (:func:`profile_label`), then
-        :func:`model_suffix` of the model zip (a ``--policy`` function: none)."""
+        :func:`model_suffix` of the agent's digest (:meth:`agent_sha256`)."""
         named = replace(self.key(), profile=profile_label(self.profile))
-        digest = sha256_file(self.model) if not self.policy and Path(self.model).is_file() \
-            else None
-        return named.slug() + model_suffix(digest)
+        return named.slug() + model_suffix(self.agent_sha256())
+
+    def agent_sha256(self) -> str | None:
+        """The digest the log will record for the agent: the model zip's sha256, or the
+        ``--policy`` function's source file's (importing the module, as recording does); None
+        for a model file that does not exist (recording refuses it)."""
+        if self.policy:
+            from record.agents.policy import load_function
+
+            return load_function(self.policy, self.policy_output).sha256
+        return sha256_file(self.model) if Path(self.model).is_file() else None
 
     def to_json(self) -> str:
         """Canonical JSON of the configuration (paths as strings).
