@@ -27,6 +27,13 @@ def shipped_model_sha256() -> str:
     return sha256_file(DEFAULT_MODEL)
 
 
+@lru_cache(maxsize=64)
+def _file_sha256(path: str, size: int, mtime_ns: int) -> str:
+    """sha256 of a file, cached while its size and modification time stay the same (a grid
+    names its model once per task and again in its summary)."""
+    return sha256_file(Path(path))
+
+
 def model_suffix(model_sha256: str | None) -> str:
     """The part of a configuration's name that tells its agent: ``__model<first 8 hex digits of
     its sha256>`` for any agent but the shipped DQN, "" for the shipped DQN (and for an agent
@@ -204,7 +211,11 @@ class RunConfig:
             from record.agents.policy import load_function
 
             return load_function(self.policy, self.policy_output).sha256
-        return sha256_file(self.model) if Path(self.model).is_file() else None
+        path = Path(self.model)
+        if not path.is_file():
+            return None
+        stat = path.stat()
+        return _file_sha256(str(path.resolve()), stat.st_size, stat.st_mtime_ns)
 
     def to_json(self) -> str:
         """Canonical JSON of the configuration (paths as strings).
