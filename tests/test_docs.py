@@ -48,7 +48,9 @@ FIXTURE_LOG = ROOT / "tests" / "fixtures" / "in-distribution_adaptive_cautious_3
 #: (document, first line) of every block marked as a fragment
 FRAGMENTS = {("docs/write-your-own-norm.md",
               "def my_norm(scene: SceneBatch, context: ActionContext, /, **params) -> np.ndarray:"
-              "  # (N, 5)")}
+              "  # (N, 5)"),
+             ("docs/write-your-own-norm.md", "from scps.terms import StatefulTerm"),
+             ("docs/write-your-own-norm.md", 'supervisor = Supervisor("stateful.toml")')}
 
 
 def python_blocks() -> list[tuple[str, int, str, tuple[str, str] | None]]:
@@ -121,7 +123,23 @@ def check_same_function(code: str, module_name: str, function: str) -> None:
     module = importlib.import_module(module_name)
     namespace = dict(vars(module))
     exec(compile(code, f"<{module_name} block>", "exec"), namespace)  # the doc's own code
-    scenes = realistic_scenes(np.random.default_rng(0), 400)
+    rng = np.random.default_rng(0)
+    scenes = realistic_scenes(rng, 400)
     context = action_context(scenes, load_profile("cautious"))
-    np.testing.assert_array_equal(namespace[function](scenes, context),
-                                  getattr(module, function)(scenes, context))
+    shown, shipped = namespace[function], getattr(module, function)
+    assert shown is not shipped
+    if not hasattr(shipped, "update"):  # a stateless term
+        np.testing.assert_array_equal(shown(scenes, context), shipped(scenes, context))
+        return
+    # a stateful term: the same costs and states along a few steps of random actions
+    states = [term.initial(400) for term in (shown, shipped)]
+    for _ in range(4):
+        costs = [term.cost(state, scenes, context, 1.0) for term, state in
+                 zip((shown, shipped), states, strict=True)]
+        np.testing.assert_array_equal(*costs)
+        action = rng.integers(0, 5, 400)
+        states = [term.update(state, scenes, context, action, 1.0) for term, state in
+                  zip((shown, shipped), states, strict=True)]
+        assert states[0].keys() == states[1].keys()
+        for name in states[0]:
+            np.testing.assert_array_equal(states[0][name], states[1][name])
