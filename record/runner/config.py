@@ -53,7 +53,7 @@ def profile_label(profile: str) -> str:
     try:
         with profile_file(profile).open("rb") as handle:
             name = tomllib.load(handle).get("name")
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # refused with its reason when loaded
         name = None
     return name if isinstance(name, str) and name else Path(profile).stem
 
