@@ -41,8 +41,12 @@ def test_no_code_cites_the_reference_notes_outside_the_repository() -> None:
 #:       it defines must give what the shipped one gives
 #:   <!-- docs-test: fragment REASON -->  not a program (e.g. a signature): not run, and listed
 #:       in FRAGMENTS below, so that a block left out is never left out silently
+#:   <!-- docs-test: replace OLD => NEW -->  a long run: run with OLD replaced by NEW (a tiny size)
+#:   <!-- docs-test: run-by tests/FILE.py::TEST -->  run by that test, which needs a prepared
+#:       input (the test must exist and read the block's document)
 #: every other block runs as written, in an empty folder, in a fresh interpreter.
-MARKER = re.compile(r"<!--\s*docs-test:\s*(files|same-as|fragment)\s+(.*?)\s*-->\s*\n```python\n")
+MARKER = re.compile(r"<!--\s*docs-test:\s*(files|same-as|fragment|replace|run-by)\s+(.*?)\s*-->"
+                    r"\s*\n```python\n")
 BLOCK = re.compile(r"```python\n(.*?)```", re.S)
 FIXTURE_LOG = ROOT / "tests" / "fixtures" / "in-distribution_adaptive_cautious_3ep.mcap"
 #: (document, first line) of every block marked as a fragment
@@ -100,6 +104,15 @@ def test_python_block_runs_as_written(doc: str, line: int, code: str,
         module_name, function = marker[1].split(":")
         check_same_function(code, module_name, function)
         return
+    if marker is not None and marker[0] == "run-by":
+        test_file, test_name = marker[1].split("::")
+        source = (ROOT / test_file).read_text(encoding="utf-8")
+        assert f"def {test_name}(" in source and Path(doc).name in source, marker
+        return
+    if marker is not None and marker[0] == "replace":
+        old, new = (part.strip() for part in marker[1].split("=>"))
+        assert old in code, f"{doc}:{line}: {old!r} is not in the block"
+        code = code.replace(old, new)
     if marker is not None and marker[0] == "files":
         for name in marker[1].split():
             target = tmp_path / name
