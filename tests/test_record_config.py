@@ -105,8 +105,9 @@ def test_folder_names_follow_the_profile_name_and_the_model_digest(
             (RunConfig(policy="folder_policy:act"), sha256_file(policy),
              f"in-distribution__adaptive__cautious__delta0.1__model{sha256_file(policy)[:8]}")]:
         assert config.slug() == expected
+        env_name, env_config = resolve_env(config.env)
         metadata = metadata_record(config, 0, model_sha256, profile=load_profile(config.profile),
-                                   env_name="in-distribution", env_config={}, agent="DQN")
+                                   env_name=env_name, env_config=env_config, agent="DQN")
         info = RunInfo.from_metadata(tmp_path / "exp0.mcap", metadata)
         assert config_ids([info])[0].label() == expected
     missing = RunConfig(profile=str(tmp_path / "gone.toml"))
