@@ -15,8 +15,10 @@ Every file a ``scps`` command writes goes through this module (standard library 
 
 from __future__ import annotations
 
+import errno
 import os
 import re
+import stat
 import tempfile
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -29,11 +31,42 @@ from scps.errors import ScpsError
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-def check_writable(path: Path) -> None:
-    """Raise ScpsError unless ``path`` could be created as a file.
+#: the longest file name (bytes) the filesystem takes where it cannot say (POSIX NAME_MAX)
+NAME_MAX = 255
+#: the bytes a temporary name of :func:`atomic_output` adds to the name it is for: ``.`` +
+#: ``.`` + 8 random characters + ``.tmp`` (then the name's suffix)
+_TEMPORARY_EXTRA = 1 + 1 + 8 + len(".tmp")
+
+
+def name_max(directory: Path) -> int:
+    """The longest file name (in bytes) ``directory`` takes."""
+    try:
+        return int(os.pathconf(directory, "PC_NAME_MAX"))
+    except (OSError, ValueError):
+        return NAME_MAX
+
+
+def check_name_fits(path: Path) -> None:
+    """Raise ScpsError unless ``path``'s file name fits its filesystem (before any work).
 
     Raises:
-        ScpsError: ``path`` is a directory, or its directory does not exist.
+        ScpsError: "file name too long (N bytes, at most M)".
+    """
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    limit = name_max(parent) if parent.is_dir() else NAME_MAX
+    size = len(os.fsencode(path.name))
+    if size > limit:
+        raise ScpsError(f"{path}: file name too long ({size} bytes, at most {limit})")
+
+
+def check_writable(path: Path) -> None:
+    """Raise ScpsError unless ``path`` could be created as a file, or written through (a
+    character device such as ``/dev/null``, a FIFO).
+
+    Raises:
+        ScpsError: ``path`` is a directory, a block device, a socket, a dangling symlink or a
+            symlink loop; its directory does not exist; its name is too long.
     """
     path = Path(path)
     if path.is_dir():
@@ -41,6 +74,33 @@ def check_writable(path: Path) -> None:
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise ScpsError(f"{path}: directory {parent} does not exist")
+    kind = output_kind(path)
+    if kind in ("block device", "socket"):
+        raise ScpsError(f"{path}: is a {kind}; refusing to write to it")
+    check_name_fits(path)
+
+
+def output_kind(path: Path) -> str:
+    """What is at an output's name: ``missing``, ``file`` (a regular file, also through
+    symlinks), ``device`` (a character device), ``fifo``, ``block device``, ``socket``.
+
+    Raises:
+        ScpsError: ``path`` is a dangling symlink or a symlink loop.
+    """
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        if os.path.islink(path):
+            raise ScpsError(f"{path}: is a dangling symlink (to {os.readlink(path)}); "
+                            "refusing to write through it") from None
+        return "missing"
+    except OSError as err:
+        raise ScpsError(f"{path}: cannot be written: {err.strerror}") from None
+    for test, kind in ((stat.S_ISREG, "file"), (stat.S_ISCHR, "device"), (stat.S_ISFIFO, "fifo"),
+                       (stat.S_ISBLK, "block device"), (stat.S_ISSOCK, "socket")):
+        if test(mode):
+            return kind
+    return "directory"
 
 
 def same_file(a: Path, b: Path) -> bool:
@@ -75,12 +135,20 @@ def refuse_inputs(outputs: Iterable[Path | None], inputs: Iterable[Path | None])
 
 
 def is_mcap(path: Path) -> bool:
-    """Whether ``path`` is an existing file starting with the MCAP magic."""
+    """Whether ``path`` is an existing regular file starting with the MCAP magic (a FIFO or a
+    device is never opened: reading one could block or never end)."""
     try:
-        with open(path, "rb") as handle:
-            return handle.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except OSError:
         return False
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return False
+        return os.read(fd, len(MCAP_MAGIC)) == MCAP_MAGIC
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
 
 
 def check_output(path: Path, inputs: Iterable[Path | None] = ()) -> None:
@@ -102,32 +170,104 @@ def atomic_output(path: Path, *, inputs: Iterable[Path | None] = ()) -> Iterator
     """Yield a temporary name next to ``path``; rename it to ``path`` when the block succeeds.
 
     The temporary file is hidden (``.<name>.<random>.tmp<suffix>``, keeping the suffix for
-    writers that pick the format from it) and unique, so concurrent writers never share it. On
-    success it is flushed to disk (fsync) and renamed over ``path``; on an exception, an
-    interrupt or a full disk it is deleted and ``path`` is left as it was.
+    writers that pick the format from it; a name too long for that is shortened) and unique
+    (created with ``O_EXCL``), so concurrent writers never share it and no file planted at a
+    guessed name is written through. On success it is flushed to disk (fsync) and renamed over
+    ``path``; on an exception, an interrupt or a full disk it is deleted and ``path`` is left as
+    it was.
+
+    What is at ``path`` decides how it is replaced (docs/guarantees.md):
+
+    * nothing: the new file gets the mode ``open(path, "w")`` would give it;
+    * a regular file: it is replaced, keeping its permission bits (a 0600 file stays 0600);
+    * a symlink to a regular file: the link is followed, its target replaced (as above) and
+      the link kept;
+    * a character device (``/dev/null``) or a FIFO: it is never replaced; the complete output
+      is written through to it (a FIFO nobody reads is refused with one line, not waited on).
+      The temporary file is then made in the system's temporary folder.
 
     Args:
         path: the final file name.
         inputs: files the command reads; ``path`` must be none of them.
 
     Raises:
-        ScpsError: the directory does not exist, ``path`` is a directory or an input, or
-            ``path`` is an existing MCAP log (a log is replaced only by its own writer).
+        ScpsError: the directory does not exist, ``path`` is a directory, a block device, a
+            socket, a dangling symlink or an input, or an existing MCAP log (a log is replaced
+            only by its own writer); a FIFO without a reader.
     """
     path = Path(path)
     check_output(path, inputs)
-    handle, name = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".",
-                                    prefix=f".{path.name}.", suffix=f".tmp{path.suffix}")
+    kind = output_kind(path)
+    through = kind in ("device", "fifo")
+    target = Path(os.path.realpath(path)) if kind == "file" and path.is_symlink() else path
+    folder = Path(tempfile.gettempdir()) if through else (
+        target.parent if str(target.parent) else Path("."))
+    prefix, suffix = temporary_affixes(target.name, name_max(folder))
+    handle, name = tempfile.mkstemp(dir=folder, prefix=prefix, suffix=suffix)
     os.close(handle)
     temporary = Path(name)
     try:
         yield temporary
-        _fsync(temporary)
-        os.chmod(temporary, _new_file_mode())
-        os.replace(temporary, path)
+        if through:
+            _write_through(temporary, path, kind)
+            temporary.unlink()
+        else:
+            _fsync(temporary)
+            _take_mode(temporary, target)
+            os.replace(temporary, target)
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
+
+
+def temporary_affixes(name: str, limit: int) -> tuple[str, str]:
+    """(prefix, suffix) of a hidden temporary name for ``name`` (``.<name>.`` and
+    ``.tmp<suffix>``, the name shortened) such that prefix + 8 random characters + suffix fit
+    ``limit`` bytes."""
+    suffix = f".tmp{Path(name).suffix}"
+    if len(os.fsencode(suffix)) > 16:  # an extension that long is no format: drop it
+        suffix = ".tmp"
+    room = limit - _TEMPORARY_EXTRA + len(".tmp") - len(os.fsencode(suffix))
+    stem = name
+    while len(os.fsencode(stem)) > room:
+        stem = stem[:-1]
+    return f".{stem}.", suffix
+
+
+def _take_mode(temporary: Path, target: Path) -> None:
+    """Give the temporary the permission bits (and, for root, the owner) of the file it
+    replaces, or those of a plainly created file."""
+    try:
+        old = os.stat(target)
+    except FileNotFoundError:
+        os.chmod(temporary, new_file_mode())
+        return
+    os.chmod(temporary, stat.S_IMODE(old.st_mode))
+    if os.geteuid() == 0 and (old.st_uid, old.st_gid) != (0, 0):
+        os.chown(temporary, old.st_uid, old.st_gid)
+
+
+def _write_through(temporary: Path, path: Path, kind: str) -> None:
+    """Copy the complete output into the device or FIFO at ``path`` (never replacing it)."""
+    flags = os.O_WRONLY | (os.O_NONBLOCK if kind == "fifo" else 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as err:
+        if err.errno == errno.ENXIO:
+            raise ScpsError(f"{path}: is a FIFO that no process reads; start the reader "
+                            "first") from None
+        raise ScpsError(f"{path}: cannot be written: {err.strerror}") from None
+    try:
+        os.set_blocking(fd, True)
+        with open(temporary, "rb") as source:
+            while block := source.read(1 << 20):
+                view = memoryview(block)
+                while view:
+                    view = view[os.write(fd, view):]
+    except OSError as err:
+        raise ScpsError(f"{path}: cannot be written: {err.strerror}") from None
+    finally:
+        os.close(fd)
 
 
 #: the names :func:`atomic_output` gives its temporary files
@@ -140,7 +280,7 @@ def is_temporary(name: str) -> bool:
     return _TEMPORARY.match(name) is not None
 
 
-def _new_file_mode() -> int:
+def new_file_mode() -> int:
     """The mode ``open(path, "w")`` gives a new file: 0o666 less the umask (``mkstemp`` makes
     its files 0o600, which would leave every output unreadable to the group and others)."""
     mask = os.umask(0)
@@ -177,14 +317,19 @@ def claim_exclusive(path: Path) -> BinaryIO:
     it is acquired: a file renamed away meanwhile (a finished writer) is let go and ``path``
     opened again.
 
+    The file is opened with ``O_NOFOLLOW``: a symlink planted at a work file's fixed name
+    (``x.mcap.partial``, a lock file) is refused, never written through; so is anything that
+    is not a regular file.
+
     Raises:
-        ScpsError: another process holds the lock (is writing the same output).
+        ScpsError: another process holds the lock (is writing the same output); ``path`` is a
+            symlink or not a regular file.
     """
     import fcntl
 
     path = Path(path)
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = _open_work_file(path, os.O_RDWR | os.O_CREAT)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -206,7 +351,7 @@ def check_unclaimed(path: Path) -> None:
     import fcntl
 
     try:
-        fd = os.open(path, os.O_RDONLY)
+        fd = _open_work_file(path, os.O_RDONLY)
     except FileNotFoundError:
         return
     try:
@@ -216,3 +361,28 @@ def check_unclaimed(path: Path) -> None:
                         "finish or choose another output") from None
     finally:
         os.close(fd)
+
+
+def _open_work_file(path: Path, flags: int) -> int:
+    """``os.open`` of a work file at a fixed name: never through a symlink, never blocking on a
+    FIFO, and only a regular file.
+
+    Raises:
+        FileNotFoundError: no file (and ``O_CREAT`` not given).
+        ScpsError: ``path`` is a symlink or not a regular file, or cannot be opened.
+    """
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+    except FileNotFoundError:
+        raise
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise ScpsError(f"{path} is a symlink; a work file is never written through one "
+                            "(remove it)") from None
+        raise ScpsError(f"{path}: cannot be opened: {err.strerror}") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ScpsError(f"{path} is not a regular file; a work file is never written through "
+                        "one (remove it)")
+    os.set_blocking(fd, True)
+    return fd

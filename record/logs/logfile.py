@@ -14,12 +14,13 @@ column, is the field table of :mod:`record.logs.schema`.
 
 from __future__ import annotations
 
+import glob
 import os
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -27,7 +28,14 @@ from mcap.writer import CompressionType, Writer
 from record.logs import schema, view
 from scps import signals
 from scps.errors import ScpsError
-from scps.outputs import claim_exclusive
+from scps.outputs import (
+    check_name_fits,
+    claim_exclusive,
+    is_temporary,
+    name_max,
+    new_file_mode,
+    temporary_affixes,
+)
 
 PARTIAL_SUFFIX = ".partial"
 _CHUNK_SIZE = 64 * 1024 * 1024  # bytes; never reached by one episode: chunks end at flush()
@@ -124,6 +132,13 @@ class LogWriter:
     A writer never replaces an existing ``path``: it refuses to start (or to rename) if one
     exists.
 
+    A ``.partial`` left by an earlier, stopped run keeps its finished episodes until this run
+    has more: the new episodes go to a hidden temporary file beside it (locked, created with
+    ``O_EXCL``) that replaces the old ``.partial`` in one rename once it holds more finished
+    episodes than the old one (or when the log is complete). Stopped before that, the new file
+    is deleted and the old ``.partial`` stays as it was. A symlink or a non-regular file at the
+    ``.partial`` name is refused (never written through).
+
     Raises:
         ScpsError: on entry, ``path`` exists or another process writes its ``.partial``.
     """
@@ -133,6 +148,7 @@ class LogWriter:
         self.path = Path(path)
         self._view = view
         self.partial = partial_path(self.path)
+        check_name_fits(self.partial)
         self._metadata = {"schema_version": str(schema.SCHEMA_VERSION), **run_metadata}
         self._dt_ns = round(dt_s * 1e9)
         self._time_ns = 0
@@ -140,12 +156,20 @@ class LogWriter:
 
     def __enter__(self) -> LogWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._stream = claim_exclusive(self.partial)
+        self._claim = claim_exclusive(self.partial)
         if self.path.exists():
-            self._stream.close()
+            self._claim.close()
             raise ScpsError(f"output {self.path} exists (written meanwhile by another "
                             "process?); refusing to overwrite it")
-        self._stream.truncate(0)
+        self._written = 0
+        self._kept = finished_episodes(self.partial)
+        _remove_stale_temporaries(self.partial)
+        self._temporary: Path | None = None
+        if self._kept:
+            self._temporary, self._stream = _locked_temporary(self.partial)
+        else:
+            self._claim.truncate(0)
+            self._stream = self._claim
         self._writer = Writer(self._stream, chunk_size=_CHUNK_SIZE,
                               compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._writer.start(profile="scps", library=f"scps-log v{schema.SCHEMA_VERSION}")
@@ -181,6 +205,17 @@ class LogWriter:
         _check_columns(record.columns)
         with signals.deferred():  # a signal mid-episode would leave a chunk without its index
             self._write_episode(record)
+            self._written += 1
+            if self._temporary is not None and self._written > self._kept:
+                self._take_partial_name()
+
+    def _take_partial_name(self) -> None:
+        """Rename the temporary file over the old ``.partial`` (which had fewer episodes)."""
+        assert self._temporary is not None
+        os.replace(self._temporary, self.partial)
+        self._temporary = None
+        self._claim.close()
+        self._claim = self._stream
 
     def _write_episode(self, record: EpisodeRecord) -> None:
         last_ns = self._time_ns
@@ -230,9 +265,52 @@ class LogWriter:
             self._stream.flush()
             if exc_type is None and self._complete:
                 os.fsync(self._stream.fileno())
+                if self._temporary is not None:
+                    self._take_partial_name()
                 if self.path.exists():
                     raise ScpsError(f"output {self.path} appeared while recording; the new log "
                                     f"is kept as {self.partial}")
                 self.partial.replace(self.path)
         finally:
+            if self._temporary is not None:  # fewer episodes than the old .partial: keep that
+                self._temporary.unlink(missing_ok=True)
             self._stream.close()
+            self._claim.close()
+
+
+def finished_episodes(partial: Path) -> int:
+    """How many finished episodes a (``.partial``) log holds; 0 if it is empty or unreadable."""
+    from record.logs.logread import read_log
+
+    try:
+        if partial.stat().st_size == 0:
+            return 0
+        return len(read_log(partial, check_data_crc=False, scenes=False).episodes)
+    except (OSError, ScpsError):
+        return 0
+
+
+def _temporary_names(partial: Path) -> tuple[str, str]:
+    """(prefix, suffix) of the temporary files a writer of ``partial`` makes."""
+    return temporary_affixes(partial.name, name_max(partial.parent))
+
+
+def _locked_temporary(partial: Path) -> tuple[Path, BinaryIO]:
+    """A new hidden file beside ``partial`` (``O_EXCL``), opened and exclusively locked."""
+    import fcntl
+    import tempfile
+
+    prefix, suffix = _temporary_names(partial)
+    fd, name = tempfile.mkstemp(dir=partial.parent, prefix=prefix, suffix=suffix)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    os.fchmod(fd, new_file_mode())
+    return Path(name), os.fdopen(fd, "r+b")
+
+
+def _remove_stale_temporaries(partial: Path) -> None:
+    """Delete the temporary files of writers of ``partial`` that were killed (the caller holds
+    ``partial``'s lock, so no writer of it is running)."""
+    prefix, suffix = _temporary_names(partial)
+    for candidate in partial.parent.glob(f"{glob.escape(prefix)}*{suffix}"):
+        if is_temporary(candidate.name) and len(candidate.name) == len(prefix) + 8 + len(suffix):
+            candidate.unlink(missing_ok=True)

@@ -30,7 +30,7 @@ from record.sim.envs import fast_sim_installed, resolve_env
 from scps import numerics
 from scps.costs import describe_terms
 from scps.errors import FieldError, ScpsError
-from scps.outputs import check_unclaimed, refuse_inputs
+from scps.outputs import check_name_fits, check_unclaimed, refuse_inputs
 from scps.profiles import Profile, load_profile
 
 _PACKAGES = ("numpy", "scipy", "torch", "stable-baselines3", "highway-env", "gymnasium", "mcap",
@@ -342,6 +342,8 @@ def validate_tasks(tasks: Sequence[Task]) -> dict[str, str]:
         raise ScpsError("two tasks would write the same output file")
     inputs = {p for t in tasks for p in _input_files(t.config)}
     refuse_inputs([q for p in paths for q in (p, partial_path(p))], sorted(inputs))
+    for path in paths:
+        check_name_fits(partial_path(path))  # a name too long fails before the work
     return hashes
 
 
