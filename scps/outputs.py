@@ -166,7 +166,8 @@ def check_output(path: Path, inputs: Iterable[Path | None] = ()) -> None:
 
 
 @contextmanager
-def atomic_output(path: Path, *, inputs: Iterable[Path | None] = ()) -> Iterator[Path]:
+def atomic_output(path: Path, *, inputs: Iterable[Path | None] = (),
+                  follow: bool = True) -> Iterator[Path]:
     """Yield a temporary name next to ``path``; rename it to ``path`` when the block succeeds.
 
     The temporary file is hidden (``.<name>.<random>.tmp<suffix>``, keeping the suffix for
@@ -180,8 +181,10 @@ def atomic_output(path: Path, *, inputs: Iterable[Path | None] = ()) -> Iterator
 
     * nothing: the new file gets the mode ``open(path, "w")`` would give it;
     * a regular file: it is replaced, keeping its permission bits (a 0600 file stays 0600);
-    * a symlink to a regular file: the link is followed, its target replaced (as above) and
-      the link kept;
+    * a symlink to a regular file: with ``follow`` (an output the user names) the link is
+      followed, its target replaced (as above) and the link kept; without (a file a command
+      names itself: checkpoints, a dataset's files, training outputs) the link itself is
+      replaced and its target never written;
     * a character device (``/dev/null``) or a FIFO: it is never replaced; the complete output
       is written through to it (a FIFO nobody reads is refused with one line, not waited on).
       The temporary file is then made in the system's temporary folder.
@@ -189,6 +192,8 @@ def atomic_output(path: Path, *, inputs: Iterable[Path | None] = ()) -> Iterator
     Args:
         path: the final file name.
         inputs: files the command reads; ``path`` must be none of them.
+        follow: follow a symlink at ``path`` (else replace the link; devices and FIFOs are
+            then refused too).
 
     Raises:
         ScpsError: the directory does not exist, ``path`` is a directory, a block device, a
@@ -196,8 +201,13 @@ def atomic_output(path: Path, *, inputs: Iterable[Path | None] = ()) -> Iterator
             only by its own writer); a FIFO without a reader.
     """
     path = Path(path)
-    check_output(path, inputs)
-    kind = output_kind(path)
+    if not follow and path.is_symlink():
+        kind = "link"
+    else:
+        check_output(path, inputs)
+        kind = output_kind(path)
+        if not follow and kind in ("device", "fifo"):
+            raise ScpsError(f"{path}: is a {kind}, not a file; refusing to write to it")
     through = kind in ("device", "fifo")
     target = Path(os.path.realpath(path)) if kind == "file" and path.is_symlink() else path
     folder = Path(tempfile.gettempdir()) if through else (
@@ -296,15 +306,17 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
-def write_text(path: Path, text: str, *, inputs: Iterable[Path | None] = ()) -> None:
+def write_text(path: Path, text: str, *, inputs: Iterable[Path | None] = (),
+               follow: bool = True) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_output`)."""
-    with atomic_output(path, inputs=inputs) as temporary:
+    with atomic_output(path, inputs=inputs, follow=follow) as temporary:
         temporary.write_text(text, encoding="utf-8")
 
 
-def write_bytes(path: Path, data: bytes, *, inputs: Iterable[Path | None] = ()) -> None:
+def write_bytes(path: Path, data: bytes, *, inputs: Iterable[Path | None] = (),
+                follow: bool = True) -> None:
     """Write ``data`` to ``path`` atomically (:func:`atomic_output`)."""
-    with atomic_output(path, inputs=inputs) as temporary:
+    with atomic_output(path, inputs=inputs, follow=follow) as temporary:
         temporary.write_bytes(data)
 
 
@@ -329,7 +341,7 @@ def claim_exclusive(path: Path) -> BinaryIO:
 
     path = Path(path)
     while True:
-        fd = _open_work_file(path, os.O_RDWR | os.O_CREAT)
+        fd = open_work_file(path, os.O_RDWR | os.O_CREAT)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -351,7 +363,7 @@ def check_unclaimed(path: Path) -> None:
     import fcntl
 
     try:
-        fd = _open_work_file(path, os.O_RDONLY)
+        fd = open_work_file(path, os.O_RDONLY)
     except FileNotFoundError:
         return
     try:
@@ -363,7 +375,7 @@ def check_unclaimed(path: Path) -> None:
         os.close(fd)
 
 
-def _open_work_file(path: Path, flags: int) -> int:
+def open_work_file(path: Path, flags: int) -> int:
     """``os.open`` of a work file at a fixed name: never through a symlink, never blocking on a
     FIFO, and only a regular file.
 

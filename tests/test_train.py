@@ -28,7 +28,7 @@ def test_train_writes_model_log_and_curve(tmp_path: Path, short_env: Path) -> No
     out = tmp_path / "a"
     assert model == out / "model.zip" and model.exists()
     assert (out / "learning_curve.png").stat().st_size > 0
-    assert (out / "checkpoints" / "latest.zip").exists()
+    assert (out / "checkpoints" / "latest.json").exists()
     rows = list(csv.DictReader((out / "train_log.csv").open()))
     assert rows and all(int(r["length"]) >= 1 for r in rows)
     assert int(rows[-1]["timestep"]) <= 60

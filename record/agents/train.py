@@ -6,17 +6,23 @@ Training writes into one output directory::
     OUT/train_log.csv             one row per finished episode: timestep, return, length, crashed
     OUT/learning_curve.png        rolling return and crash rate against timesteps
     OUT/train_config.json         the TrainConfig used and the numeric fingerprint
-    OUT/checkpoints/latest.zip    periodic checkpoint (model + optimiser state)
-    OUT/checkpoints/replay_buffer.pkl   replay buffer at that checkpoint (for --resume)
+    OUT/checkpoints/              periodic checkpoint (record.agents.checkpoint): model and
+                                  optimiser state, replay buffer (numpy), latest.json
 
 An output directory that already holds a model or a checkpoint is refused unless ``resume``
 continues its run or ``force`` trains anew over it. A full training (100,000 timesteps, one
 environment) took 1 h 34 min on this project's 2 shared CPU cores (:data:`FULL_TRAINING_TIME`).
 
 ``--resume`` continues from the latest checkpoint: the model, its optimiser, the replay buffer
-and the timestep counter are restored and the CSV is cut back to the checkpoint's timestep. The
-environments restart with fresh episodes, so a resumed run is not bit-identical to an
-uninterrupted one (documented in record/data/models/README.md).
+and the timestep counter are restored and the CSV is cut back to the checkpoint's timestep (a
+row torn by a kill is dropped). Nothing is unpickled: the checkpoint's files are verified
+against the digests recorded when they were saved and read as tensors and arrays only
+(:mod:`record.agents.checkpoint`). A resume with another configuration than the checkpoint's
+(:func:`run_identity`: environment, seed, environments, ...) is refused, so
+``train_config.json`` always describes the run. ``--force`` first deletes the previous run's
+model, log, curve and checkpoint, then writes the new configuration. The environments restart
+with fresh episodes, so a resumed run is not bit-identical to an uninterrupted one (documented
+in record/data/models/README.md).
 """
 
 from __future__ import annotations
@@ -30,10 +36,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from record.agents import checkpoint
 from record.sim.envs import fast_sim_installed, resolve_env
 from scps import numerics
 from scps.errors import FieldError, ScpsError
-from scps.outputs import atomic_output, claim_exclusive, write_text
+from scps.outputs import atomic_output, claim_exclusive, open_work_file, write_text
 
 #: The paper's Table 4 (the SB3 defaults the authors used for everything else).
 DQN_HYPERPARAMETERS: dict[str, Any] = {
@@ -52,6 +59,11 @@ FULL_TRAINING_TIME = "1 h 34 min for 100,000 timesteps with --n-envs 1 on 2 shar
 LOG_FIELDS = ("timestep", "episode", "return", "length", "crashed")
 #: the file in ``--out`` a training run holds locked while it runs (removed when it ends)
 LOCK_NAME = ".scps-train.lock"
+#: TrainConfig fields that may change between a run and its resume (they do not change what is
+#: trained); every other field is the run's identity (:func:`run_identity`)
+RESUMABLE_CHANGES = ("out", "timesteps", "resume", "force", "torch_threads", "checkpoint_every")
+#: what --force deletes before the new run writes its configuration
+RUN_FILES = ("model.zip", "train_log.csv", "learning_curve.png", "train_config.json")
 
 
 #: the largest training seed: numpy and SB3 seed with 32-bit unsigned integers
@@ -113,14 +125,14 @@ class TrainConfig:
         """
         if self.force:
             return
-        model, checkpoint = self.out / "model.zip", self.out / "checkpoints" / "latest.zip"
-        if self.resume and checkpoint.exists():
+        model, held = self.out / "model.zip", checkpoint.existing(self.out / "checkpoints")
+        if self.resume and held is not None:
             return
         if self.resume and model.exists():
             raise FieldError("out", f": {model} exists but no checkpoint to resume from; "
                              "{force} trains anew over it", refs=("force",))
-        for found in (model, checkpoint):
-            if found.exists():
+        for found in (model, held):
+            if found is not None and found.exists():
                 raise FieldError("out", f": {found} exists; {{resume}} continues its run from the "
                                  "checkpoint, {force} trains anew over it", refs=("resume", "force"))
 
@@ -181,20 +193,51 @@ def _new_model(config: TrainConfig, env: Any) -> Any:
     )
 
 
+def run_identity(config: TrainConfig) -> dict[str, Any]:
+    """What defines a training run: every TrainConfig field but :data:`RESUMABLE_CHANGES`, and
+    the environment configuration by content (a JSON file edited between runs is another
+    environment)."""
+    identity = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()
+                if k not in RESUMABLE_CHANGES}
+    identity["env_config"] = json.loads(json.dumps(resolve_env(config.env)[1], sort_keys=True,
+                                                   default=str))
+    return identity
+
+
+def _log_row(row: dict[str, str | None]) -> bool:
+    """Whether a CSV row is whole (every field present and of its type)."""
+    try:
+        int(row["timestep"] or ""), int(row["episode"] or ""), float(row["return"] or "")
+        int(row["length"] or ""), int(row["crashed"] or "")
+    except (TypeError, ValueError):
+        return False
+    return None not in row and all(row.get(name) is not None for name in LOG_FIELDS)
+
+
 def _truncate_log(path: Path, timestep: int) -> int:
-    """Drop log rows written after ``timestep``; return how many episodes remain."""
+    """Drop log rows written after ``timestep`` and a last row a kill tore (no line end, or
+    fields missing); return how many episodes remain."""
     if not path.exists():
         return 0
-    with path.open(newline="") as handle:
-        rows = [r for r in csv.DictReader(handle) if int(r["timestep"]) <= timestep]
-    with atomic_output(path) as temporary, temporary.open("w", newline="") as handle:
+    text = path.read_text(encoding="utf-8", errors="replace")
+    if text and not text.endswith("\n"):
+        text = text[:text.rfind("\n") + 1]  # the torn last line
+    rows = []
+    for row in csv.DictReader(text.splitlines()):
+        if not _log_row(row):
+            break
+        if int(row["timestep"] or 0) <= timestep:
+            rows.append(row)
+    with atomic_output(path, follow=False) as temporary, \
+            temporary.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=LOG_FIELDS)
         writer.writeheader()
         writer.writerows(rows)
     return len(rows)
 
 
-def _make_callback(config: TrainConfig, episodes_done: int, start_step: int) -> Any:
+def _make_callback(config: TrainConfig, episodes_done: int, start_step: int,
+                   identity: dict[str, Any]) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
@@ -206,7 +249,8 @@ def _make_callback(config: TrainConfig, episodes_done: int, start_step: int) -> 
 
         def _on_training_start(self) -> None:
             new_file = not log_path.exists()
-            self._handle = log_path.open("a", newline="")
+            self._handle = os.fdopen(open_work_file(log_path, os.O_WRONLY | os.O_APPEND
+                                                    | os.O_CREAT), "a", newline="")
             self._writer = csv.DictWriter(self._handle, fieldnames=LOG_FIELDS)
             if new_file:
                 self._writer.writeheader()
@@ -239,11 +283,7 @@ def _make_callback(config: TrainConfig, episodes_done: int, start_step: int) -> 
             self._bar.set_postfix(episodes=self._episodes)
 
         def _checkpoint(self) -> None:
-            ckpt_dir.mkdir(parents=True, exist_ok=True)
-            self.model.save(ckpt_dir / "latest.tmp.zip")
-            self.model.save_replay_buffer(ckpt_dir / "replay_buffer.tmp.pkl")  # type: ignore[attr-defined]
-            (ckpt_dir / "replay_buffer.tmp.pkl").replace(ckpt_dir / "replay_buffer.pkl")
-            (ckpt_dir / "latest.tmp.zip").replace(ckpt_dir / "latest.zip")
+            checkpoint.save(self.model, ckpt_dir, identity)
             self._last_ckpt = self.num_timesteps
 
         def _on_training_end(self) -> None:
@@ -297,6 +337,14 @@ def train(config: TrainConfig, *, sim: str = "auto") -> Path:
         return _train(config, sim)
 
 
+def _remove_previous_run(out: Path) -> None:
+    """Delete what an earlier run wrote into ``out`` (``--force``): its model, log, curve,
+    configuration and checkpoint."""
+    for name in RUN_FILES:
+        (out / name).unlink(missing_ok=True)
+    checkpoint.remove_all(out / "checkpoints")
+
+
 @contextmanager
 def _claimed(out: Path) -> Iterator[None]:
     """Hold ``out``'s training lock (:data:`LOCK_NAME`) for the block: a second training run
@@ -334,35 +382,44 @@ def _check_same_numerics(path: Path, fingerprint: dict[str, str]) -> None:
 
 def _train(config: TrainConfig, sim: str) -> Path:
     import torch
-    from stable_baselines3 import DQN
 
     torch.set_num_threads(config.torch_threads)
+    ckpt_dir = config.out / "checkpoints"
+    log_path = config.out / "train_log.csv"
+    identity = run_identity(config)
     fingerprint = numerics.fingerprint()
-    if config.resume and (config.out / "checkpoints" / "latest.zip").exists():
-        _check_same_numerics(config.out / "train_config.json", fingerprint)
+    resuming = config.resume and checkpoint.existing(ckpt_dir) is not None
+    try:
+        if resuming:  # refused before anything is written: another run, changed files
+            _check_same_numerics(config.out / "train_config.json", fingerprint)
+            checkpoint.check(ckpt_dir, identity)
+        elif config.force:  # the previous run goes before the new configuration is written
+            _remove_previous_run(config.out)
+    except ScpsError as err:
+        raise FieldError("out", f": {err}", refs=("force",)) from None
     write_text(config.out / "train_config.json",
                json.dumps({**{k: str(v) if isinstance(v, Path) else v
                               for k, v in asdict(config).items()}, "numerics": fingerprint},
-                          indent=2) + "\n")
+                          indent=2) + "\n", follow=False)
     env = _make_vec_env(config, sim)
-    ckpt = config.out / "checkpoints" / "latest.zip"
-    log_path = config.out / "train_log.csv"
-    if config.resume and ckpt.exists():
-        model = DQN.load(ckpt, env=env, device="cpu")
-        model.load_replay_buffer(config.out / "checkpoints" / "replay_buffer.pkl")
-        start = int(model.num_timesteps)
+    model = _new_model(config, env)
+    if resuming:
+        try:
+            start = checkpoint.restore(model, ckpt_dir, identity)
+        except ScpsError as err:
+            raise FieldError("out", f": {err}", refs=("force",)) from None
         episodes = _truncate_log(log_path, start)
     else:
         if config.resume:
             print(f"no checkpoint under {config.out}: starting from scratch")
-        model, start, episodes = _new_model(config, env), 0, 0
+        start, episodes = 0, 0
         log_path.unlink(missing_ok=True)
     remaining = config.timesteps - start
     if remaining > 0:
         model.learn(total_timesteps=remaining, reset_num_timesteps=not config.resume or start == 0,
-                    callback=_make_callback(config, episodes, start))
+                    callback=_make_callback(config, episodes, start, identity))
     final = config.out / "model.zip"
-    with atomic_output(final) as temporary:
+    with atomic_output(final, follow=False) as temporary:
         model.save(temporary)
     env.close()
     if log_path.exists():
