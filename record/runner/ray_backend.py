@@ -8,8 +8,9 @@ mid-grid resumes like the local backend.
 
 What travels to the workers: one object in Ray's object store (``ray.put``, once per run) holding
 the bytes of every model, profile and environment file the tasks name, so workers need no shared
-filesystem; each worker writes them to a private temporary folder under their sha256 and caches
-what it loads. Shipped profile and environment names travel as names (every worker has the same
+filesystem; each worker writes them to its user's private folder (:func:`cache_folder`,
+0700, owner checked) under their sha256, and checks the sha256 of a cached file every time before
+using it, so a file planted or changed there is never used. Shipped profile and environment names travel as names (every worker has the same
 ``scps`` installed). A profile whose custom terms import Python modules needs those modules
 importable on the workers too (installed, or Ray's ``runtime_env``): they are code, not data.
 
@@ -25,6 +26,7 @@ import hashlib
 import logging
 import os
 import socket
+import stat
 import tempfile
 from collections import deque
 from collections.abc import Iterator, Sequence
@@ -99,16 +101,62 @@ def bundle_files(tasks: Sequence[Task]) -> dict[str, bytes]:
     return files
 
 
-def _materialise(name: str, data: bytes) -> str:
-    """Write ``data`` once into this worker's private folder; keep the file name's suffix."""
-    digest = hashlib.sha256(data).hexdigest()
+def cache_folder() -> Path:
+    """This user's private folder of shipped files on a worker: ``$TMPDIR/scps-ray-<uid>``,
+    created 0700; an existing one must be a directory (not a symlink) owned by this user that
+    no one else can write or read.
+
+    Raises:
+        ScpsError: the folder exists but is not private to this user (on a shared /tmp another
+            user could have planted files in it).
+    """
     folder = Path(tempfile.gettempdir()) / f"scps-ray-{os.getuid()}"
-    folder.mkdir(mode=0o700, exist_ok=True)
+    try:
+        os.mkdir(folder, 0o700)
+    except FileExistsError:
+        pass
+    info = os.lstat(folder)
+    if not stat.S_ISDIR(info.st_mode) or info.st_uid != os.getuid() or info.st_mode & 0o077:
+        what = ("a symlink" if stat.S_ISLNK(info.st_mode) else
+                "not a directory" if not stat.S_ISDIR(info.st_mode) else
+                f"owned by uid {info.st_uid}" if info.st_uid != os.getuid() else
+                f"mode {stat.S_IMODE(info.st_mode):04o}")
+        raise ScpsError(f"Ray worker cache {folder} is {what}, not a folder private to uid "
+                        f"{os.getuid()} (0700); refusing to use it (remove it)")
+    return folder
+
+
+def _holds(path: Path, digest: str) -> bool:
+    """Whether ``path`` is a regular file (not a symlink) whose sha256 is ``digest``."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError:
+        return False
+    with os.fdopen(fd, "rb") as handle:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return False
+        found = hashlib.sha256()
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            found.update(block)
+    return found.hexdigest() == digest
+
+
+def _materialise(name: str, data: bytes) -> str:
+    """This worker's copy of a shipped file, in :func:`cache_folder` under its sha256 (keeping
+    the file name's suffix). A cached file is used only if its content has that sha256 (checked
+    every time); otherwise it is written anew (random temporary name, one rename)."""
+    digest = hashlib.sha256(data).hexdigest()
+    folder = cache_folder()
     target = folder / f"{digest}{Path(name).suffix}"
-    if not target.exists():
-        partial = target.with_name(f"{target.name}.{os.getpid()}.tmp")
-        partial.write_bytes(data)
-        partial.replace(target)
+    if not _holds(target, digest):
+        fd, partial = tempfile.mkstemp(dir=folder, prefix=f".{digest}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as handle:
+                handle.write(data)
+            os.replace(partial, target)
+        except BaseException:
+            Path(partial).unlink(missing_ok=True)
+            raise
     return str(target)
 
 
