@@ -17,6 +17,8 @@ TABLE_FORMATS = {"markdown": "md", "csv": "csv", "latex": "tex"}
 
 
 DEFAULT_LOGS = Path("runs/record")
+#: the most bootstrap resamples (memory grows with them: about 0.7 KB each per configuration)
+MAX_RESAMPLES = 100_000
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -188,8 +190,8 @@ def run(args: argparse.Namespace) -> int:
     from scps.outputs import write_text
     from scps.profiles import load_profile, shipped_profiles
 
-    if args.resamples < 100:
-        raise ScpsError(f"--resamples must be >= 100, got {args.resamples}")
+    if not 100 <= args.resamples <= MAX_RESAMPLES:
+        raise ScpsError(f"--resamples must be in 100..{MAX_RESAMPLES}, got {args.resamples}")
     if not args.paths:
         if not DEFAULT_LOGS.is_dir():
             raise ScpsError(f"no log paths given, and {DEFAULT_LOGS} (where 'scps record' writes) "

@@ -62,7 +62,7 @@ from record.logs.schema import SUMMARY_FIELDS
 from record.runner.config import ConfigKey
 from scps.costs import NORM_NAMES
 from scps.errors import ScpsError, read_user_file
-from scps.outputs import write_bytes
+from scps.outputs import atomic_directory
 from scps.profiles import Profile, parse_profile, profile_to_toml
 
 FORMAT = "scps-results-dataset"
@@ -227,7 +227,9 @@ def write_dataset(directory: Path, runs: Sequence[LoadedRun], notes: Sequence[st
     """Write the results dataset of read runs (module docstring).
 
     Args:
-        directory: the dataset directory (created; its four files are replaced).
+        directory: the dataset directory, replaced as a set (:func:`scps.outputs.atomic_directory`:
+            built beside it and switched in with one rename, so a kill or a full disk leaves
+            the previous dataset whole); it may hold only a dataset's files.
         runs: the runs of :func:`analyze.load.read_runs`, read with
             ``RecostPlan(export=recost_profiles)``.
         notes: the notes of ``read_runs`` (shown again when the dataset is analysed).
@@ -244,7 +246,8 @@ def write_dataset(directory: Path, runs: Sequence[LoadedRun], notes: Sequence[st
         The manifest written.
 
     Raises:
-        ScpsError: ``directory`` holds logs; two different recorded profiles share a name.
+        ScpsError: ``directory`` holds logs or other files than a dataset's; two different
+            recorded profiles share a name.
         ValueError: a run was not re-costed under a profile of ``recost_profiles``.
     """
     if directory.is_dir() and next(directory.rglob("*.mcap*"), None) is not None:
@@ -278,14 +281,14 @@ def write_dataset(directory: Path, runs: Sequence[LoadedRun], notes: Sequence[st
         "profiles": _profile_texts([run.info.profile for run in runs]),
         "recost_profiles": {name: profile_to_toml(p) for name, p in stored.items()},
         "notes": list(notes), "logs": _log_entries(frames.runs, paths, hashes)}
-    directory.mkdir(parents=True, exist_ok=True)
-    for name, (table, dictionary) in tables.items():
-        data = _encoded(table, dictionary)
-        write_bytes(directory / name, data)
-        manifest["files"][name] = {"sha256": hashlib.sha256(data).hexdigest(),
-                                   "rows": table.num_rows, "bytes": len(data)}
-    text = json.dumps(clean(manifest), indent=1, allow_nan=False) + "\n"
-    write_bytes(directory / MANIFEST, text.encode("utf-8"))
+    with atomic_directory(directory, allowed=(*DATA_FILES, MANIFEST)) as staging:
+        for name, (table, dictionary) in tables.items():
+            data = _encoded(table, dictionary)
+            (staging / name).write_bytes(data)
+            manifest["files"][name] = {"sha256": hashlib.sha256(data).hexdigest(),
+                                       "rows": table.num_rows, "bytes": len(data)}
+        text = json.dumps(clean(manifest), indent=1, allow_nan=False) + "\n"
+        (staging / MANIFEST).write_bytes(text.encode("utf-8"))
     return manifest
 
 

@@ -24,6 +24,12 @@ IndexArray = NDArray[np.intp]
 _ITEM = re.compile(r"^(\d+)(?:-(\d+))?$")
 
 
+#: the most episodes a selection may name (a log holds at most 1000: RunConfig.episodes), and
+#: the largest episode number (episodes are numbered from 0)
+MAX_SELECTED = 100_000
+MAX_EPISODE_NUMBER = MAX_SELECTED - 1
+
+
 def parse_episodes(text: str | None) -> tuple[int, ...] | None:
     """Parse an ``--episodes`` selection.
 
@@ -34,11 +40,13 @@ def parse_episodes(text: str | None) -> tuple[int, ...] | None:
         The selected episode numbers, sorted and unique; None for every episode.
 
     Raises:
-        ScpsError: bad syntax, a range A-B with A > B, or an empty selection.
+        ScpsError: bad syntax, a range A-B with A > B, an empty selection, more than
+            :data:`MAX_SELECTED` episodes or a number above :data:`MAX_EPISODE_NUMBER`.
     """
     if text is None or text.strip().lower() == "all":
         return None
     chosen: set[int] = set()
+    count = 0
     for item in text.replace(" ", "").split(","):
         if not item:
             continue
@@ -50,6 +58,10 @@ def parse_episodes(text: str | None) -> tuple[int, ...] | None:
         last = int(match.group(2)) if match.group(2) is not None else first
         if last < first:
             raise FieldError("episodes", f": empty range {item!r} (start after end)")
+        count += last - first + 1
+        if count > MAX_SELECTED or last > MAX_EPISODE_NUMBER:
+            raise FieldError("episodes", f": {text!r} selects more than {MAX_SELECTED} episodes "
+                             f"or names an episode above {MAX_EPISODE_NUMBER}")
         chosen.update(range(first, last + 1))
     if not chosen:
         raise FieldError("episodes", f": the selection {text!r} selects no episode")

@@ -7,6 +7,10 @@ from typing import TypeVar
 
 T = TypeVar("T")
 
+#: the largest text file (profile, environment, grid, manifest) a command reads, in bytes: far
+#: above any real one, so a path such as /dev/zero or a huge file is refused, not read to the end
+MAX_USER_FILE_BYTES = 16 * 1024 * 1024
+
 
 class ScpsError(ValueError):
     """Bad input from the user: a file, option or value that cannot be used.
@@ -61,7 +65,7 @@ def read_user_file(path: str | os.PathLike[str], what: str, parse: Callable[[str
         ScpsError: "<what> '<path>' does not exist" / "cannot be read" / "is not valid <syntax>".
     """
     try:
-        text = Path(path).read_text()
+        text = read_small_file(path, what).decode("utf-8")
     except FileNotFoundError:
         raise ScpsError(f"{what} {str(path)!r} does not exist") from None
     except (OSError, UnicodeDecodeError) as err:
@@ -72,3 +76,34 @@ def read_user_file(path: str | os.PathLike[str], what: str, parse: Callable[[str
         raise ScpsError(f"{what} {str(path)!r} is not valid {syntax}: {err}") from None
     except RecursionError:
         raise ScpsError(f"{what} {str(path)!r} is nested too deeply") from None
+
+
+def read_small_file(path: str | os.PathLike[str], what: str,
+                    max_bytes: int = MAX_USER_FILE_BYTES) -> bytes:
+    """The bytes of a user-supplied regular file of at most ``max_bytes`` bytes.
+
+    Opened without blocking, so a FIFO (or a device) never hangs the command: anything that is
+    not a regular file is refused, and so is a file larger than ``max_bytes`` (checked before
+    reading it, and again while reading, in case it grows).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ScpsError: not a regular file, or larger than ``max_bytes``.
+        OSError: it cannot be read.
+    """
+    import stat
+
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    with os.fdopen(fd, "rb") as handle:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            kind = ("a FIFO" if stat.S_ISFIFO(info.st_mode) else
+                    "a device" if stat.S_ISCHR(info.st_mode) or stat.S_ISBLK(info.st_mode) else
+                    "not a regular file")
+            raise ScpsError(f"{what} {str(path)!r} is {kind}; give a regular file")
+        os.set_blocking(fd, True)
+        data = handle.read(max_bytes + 1) if info.st_size <= max_bytes else b""
+        if info.st_size > max_bytes or len(data) > max_bytes:
+            raise ScpsError(f"{what} {str(path)!r} is larger than {max_bytes} bytes, the most a "
+                            f"{what} may have")
+    return data

@@ -18,6 +18,7 @@ from __future__ import annotations
 import errno
 import os
 import re
+import shutil
 import stat
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -278,6 +279,85 @@ def _write_through(temporary: Path, path: Path, kind: str) -> None:
         raise ScpsError(f"{path}: cannot be written: {err.strerror}") from None
     finally:
         os.close(fd)
+
+
+@contextmanager
+def atomic_directory(directory: Path, *, allowed: Iterable[str]) -> Iterator[Path]:
+    """Yield a new hidden folder beside ``directory``; switch it in for ``directory`` when the
+    block succeeds, as one set.
+
+    The new set is built beside the old one (``.<name>.<random>.tmp``, every file flushed to
+    disk) and switched in with one ``renameat2(RENAME_EXCHANGE)`` (Linux; elsewhere two renames,
+    between which the old set is only under its hidden name), after which the old set is
+    deleted. A kill, an error or a full disk at any moment leaves either the whole old set or
+    the whole new one at ``directory`` (plus, after a kill, a hidden folder). A symlink at
+    ``directory`` is followed.
+
+    Args:
+        directory: the set's folder.
+        allowed: the only file names an existing ``directory`` may hold (the set's files): it
+            is replaced whole, so anything else in it is refused rather than deleted.
+
+    Raises:
+        ScpsError: ``directory`` is a file, or holds files other than ``allowed`` (hidden
+            temporary names excepted).
+    """
+    directory = Path(os.path.realpath(directory)) if Path(directory).is_symlink() else Path(directory)
+    names = set(allowed)
+    if directory.exists():
+        if not directory.is_dir():
+            raise ScpsError(f"{directory}: is a file, expected a directory")
+        foreign = sorted(p.name for p in directory.iterdir()
+                         if p.name not in names and not is_temporary(p.name))
+        if foreign:
+            raise ScpsError(f"{directory} holds other files than the ones it is written with "
+                            f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
+                            "it is replaced as a whole: write it to a directory of its own")
+    parent = directory.parent if str(directory.parent) else Path(".")
+    parent.mkdir(parents=True, exist_ok=True)
+    prefix, suffix = temporary_affixes(directory.name, name_max(parent))
+    staging = Path(tempfile.mkdtemp(dir=parent, prefix=prefix, suffix=".tmp"))
+    try:
+        yield staging
+        for child in staging.iterdir():
+            _fsync(child)
+        os.chmod(staging, 0o777 & ~_umask())
+        _fsync(staging)
+        if directory.exists():
+            _exchange(staging, directory)
+        else:
+            os.rename(staging, directory)
+        _fsync(parent)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    shutil.rmtree(staging, ignore_errors=True)  # the old set, now under the hidden name
+
+
+def _exchange(new: Path, old: Path) -> None:
+    """Swap two directories' names in one step (``renameat2(RENAME_EXCHANGE)``); where the
+    system lacks it, two renames."""
+    import ctypes
+
+    rename_exchange, at_fdcwd = 2, -100
+    libc = ctypes.CDLL(None, use_errno=True)
+    renameat2 = getattr(libc, "renameat2", None)
+    if renameat2 is not None:
+        if renameat2(at_fdcwd, os.fsencode(new), at_fdcwd, os.fsencode(old), rename_exchange) == 0:
+            return
+        if ctypes.get_errno() not in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+            raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()), str(old))
+    aside = Path(tempfile.mkdtemp(dir=old.parent, prefix=f".{old.name[:200]}.", suffix=".tmp"))
+    os.rmdir(aside)
+    os.rename(old, aside)
+    os.rename(new, old)
+    os.rename(aside, new)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 #: the names :func:`atomic_output` gives its temporary files

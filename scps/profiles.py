@@ -56,7 +56,7 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 from scps.costs import CONSTRAINT_NAMES, NORM_NAMES, profile_terms
-from scps.errors import ScpsError
+from scps.errors import ScpsError, read_small_file
 from scps.resources import shipped_path
 from scps.terms import CustomTerm
 
@@ -408,7 +408,7 @@ def load_profile(name_or_path: str | os.PathLike[str]) -> Profile:
     """
     path = _resolve(name_or_path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_small_file(path, "profile").decode("utf-8")
     except (OSError, UnicodeDecodeError) as err:
         raise ProfileError(str(path), "", f"cannot read profile: {err}", show_value=False) from None
     profile = parse_profile(text, source=str(path), code_dir=str(path.resolve().parent))

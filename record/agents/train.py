@@ -59,6 +59,11 @@ FULL_TRAINING_TIME = "1 h 34 min for 100,000 timesteps with --n-envs 1 on 2 shar
 LOG_FIELDS = ("timestep", "episode", "return", "length", "crashed")
 #: the file in ``--out`` a training run holds locked while it runs (removed when it ends)
 LOCK_NAME = ".scps-train.lock"
+#: the most training environments in one batch simulator (one process: a few KB each)
+MAX_N_ENVS = 4096
+#: the most highway-env training subprocesses (about 330 MB each): four per core, as
+#: ``scps record --workers``
+MAX_SUBPROCESS_ENVS = 4 * (os.cpu_count() or 1)
 #: TrainConfig fields that may change between a run and its resume (they do not change what is
 #: trained); every other field is the run's identity (:func:`run_identity`)
 RESUMABLE_CHANGES = ("out", "timesteps", "resume", "force", "torch_threads", "checkpoint_every")
@@ -115,6 +120,8 @@ class TrainConfig:
         from record.sim.envs import resolve_env
 
         resolve_env(self.env)  # a bad environment fails before any output exists
+        if self.n_envs > MAX_N_ENVS:
+            raise FieldError("n_envs", f"must be in 1..{MAX_N_ENVS}, got {self.n_envs}")
 
     def check_output(self) -> None:
         """Refuse an ``out`` that holds a model or a checkpoint, unless ``resume`` continues
@@ -330,11 +337,26 @@ def train(config: TrainConfig, *, sim: str = "auto") -> Path:
             or ``force`` (:meth:`TrainConfig.check_output`), or another run training into it.
     """
     config.validate()
+    _check_subprocesses(config, sim)
     config.check_output()
     config.out.mkdir(parents=True, exist_ok=True)
     with _claimed(config.out):
         config.check_output()  # again: a run that finished before we held the lock
         return _train(config, sim)
+
+
+def _check_subprocesses(config: TrainConfig, sim: str) -> None:
+    """Refuse more highway-env subprocesses than :data:`MAX_SUBPROCESS_ENVS` (before any output).
+
+    Raises:
+        FieldError: naming ``n_envs`` and the bound.
+    """
+    from record.runner.run import uses_batch
+
+    if config.n_envs > MAX_SUBPROCESS_ENVS and not uses_batch(config.env, sim):
+        raise FieldError("n_envs", f"must be at most {MAX_SUBPROCESS_ENVS} with highway-env "
+                         f"(four subprocesses per core, each about 330 MB; the batch simulator "
+                         f"takes up to {MAX_N_ENVS}), got {config.n_envs}")
 
 
 def _remove_previous_run(out: Path) -> None:

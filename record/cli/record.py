@@ -8,6 +8,8 @@ from pathlib import Path
 
 HELP = "record supervised rollouts of an agent to MCAP logs (one file per configuration x experiment)"
 DEFAULT_OUT = Path("runs/record")
+#: the most experiments per configuration (one log each)
+MAX_EXPERIMENTS = 1000
 #: RunConfig fields set by a flag of another name (scps.cli reports their errors under the flag)
 FIELD_FLAGS = {"base_seed": "--seed", "filter": "--no-filter"}
 
@@ -75,8 +77,8 @@ def run(args: argparse.Namespace) -> int:
                      episodes=args.episodes, base_seed=args.seed, temperature=args.temperature,
                      sample=args.sample, policy=args.policy, policy_output=args.policy_output)
     configs = resolve_grid(args.grid, base) if args.grid else [base]
-    if args.experiments < 1:
-        raise ScpsError(f"--experiments must be >= 1, got {args.experiments}")
+    if not 1 <= args.experiments <= MAX_EXPERIMENTS:
+        raise ScpsError(f"--experiments must be in 1..{MAX_EXPERIMENTS}, got {args.experiments}")
     if not 1 <= args.workers <= MAX_WORKERS:
         raise ScpsError(f"--workers must be in 1..{MAX_WORKERS} (four per core), "
                         f"got {args.workers}")

@@ -739,7 +739,7 @@ def find_logs(paths: Sequence[str | Path]) -> list[Path]:
         if item.is_dir():
             candidates = sorted(p for p in [*item.rglob("*.mcap"),
                                             *item.rglob(f"*.mcap{PARTIAL_SUFFIX}")]
-                                if not is_temporary(p.name))
+                                if not is_temporary(p.name) and not p.is_dir())
         elif item.exists() or item.is_symlink():  # a broken symlink fails (or is skipped) later
             candidates = [item]
         else:
