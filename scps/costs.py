@@ -38,6 +38,7 @@ Thresholds compare strictly ("below"): a TTC or gap exactly at its threshold is 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
@@ -340,8 +341,10 @@ class ActionContext:
     """Everything the costs read, per scene and action: the ``context`` of every term function.
 
     ``front`` / ``rear`` are measured in the lane each action is judged in: the ego's current
-    lane for the actions that keep it, the target lane for the lane-changing ones. Read it, never
-    modify it (terms share it).
+    lane for the actions that keep it, the target lane for the lane-changing ones. Terms share
+    it, so every array in it is read-only (:func:`action_context`): a term that writes into one
+    fails with its name (``scps profiles check`` reports it), instead of changing the costs of
+    the terms after it.
 
     Attributes:
         profile: the behaviour profile (its options shaped the context; terms get their
@@ -423,7 +426,7 @@ def action_context(scenes: SceneBatch, profile: Profile) -> ActionContext:
     }
     length = scenes.vehicle_length_m[:, None]
     rear_gap = rear_gap_m(near.rear_distance_m, length, profile.authors_rear_gap)
-    return ActionContext(
+    return _read_only(ActionContext(
         profile=profile,
         next_speed_mps=next_speed,
         next_lane=next_lane,
@@ -436,7 +439,17 @@ def action_context(scenes: SceneBatch, profile: Profile) -> ActionContext:
         vehicle_length_m=length,
         lanes_count=scenes.lanes_count[:, None],
         ttc_front_s=_front_ttc_s(scenes, ego, searched.column(0)),
-    )
+    ))
+
+
+def _read_only(context: ActionContext) -> ActionContext:
+    """``context`` with every array (also those of its SideMetrics) made read-only."""
+    for holder in (context, context.front, context.rear):
+        for item in dataclasses.fields(holder):
+            value = getattr(holder, item.name)
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+    return context
 
 
 # ---------------------------------------------------------------------------- built-in terms
@@ -721,6 +734,9 @@ def sum_terms(ctx: ActionContext, terms: tuple[CostTerm, ...],
         value = values[term.name]
         by_kind[term.kind][term.name] = value
         totals[term.kind] += term.weight * value
+    for kind, total in totals.items():
+        if not np.isfinite(total).all():
+            _raise_overflow(kind, terms, by_kind[kind])
     return CostBreakdown(
         constraints=by_kind["constraint"],
         norms=by_kind["norm"],
@@ -732,6 +748,22 @@ def sum_terms(ctx: ActionContext, terms: tuple[CostTerm, ...],
         ttc_front_s=ctx.ttc_front_s,
         context=ctx,
     )
+
+
+def _raise_overflow(kind: str, terms: tuple[CostTerm, ...], values: Mapping[str, FloatArray]
+                    ) -> None:
+    """Name the first term whose weight x value made the ``kind`` sum overflow a float."""
+    total = np.zeros(next(iter(values.values())).shape)
+    for term in terms:
+        if term.kind != kind:
+            continue
+        total = total + term.weight * values[term.name]
+        if not np.isfinite(total).all():
+            largest = float(values[term.name].max())
+            raise CostTermError(f"{term.label()}: weight {term.weight!r} x value {largest!r} "
+                                f"overflows a float (the {kind} sum is inf); use smaller "
+                                "weights or values")
+    raise CostTermError(f"the {kind} sum overflows a float")  # pragma: no cover - found above
 
 
 def evaluate(scenes: SceneBatch, profile: Profile) -> CostBreakdown:

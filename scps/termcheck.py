@@ -4,7 +4,9 @@
 each term is called on three fixed batches -- hand-built corner cases (an empty road, a one-lane
 road, the ego on the edge lanes, mid lane change, stopped, overlapping a neighbour), 256 seeded
 random scenes, and an empty batch (N = 0) -- and every exception, wrong shape or dtype, NaN,
-infinite or negative value becomes one line naming the term and the file.
+infinite or negative value becomes one line naming the term and the file. A term that writes
+into the shared context fails there too (its arrays are read-only), and so does a weight x
+value that overflows the profile's weighted sum.
 
 A stateful term (:class:`scps.terms.StatefulTerm`) is also run along generated histories: the
 random scenes cut into episodes of 1, 2, 13 and 240 steps (episode starts, a long episode) with
@@ -188,6 +190,13 @@ def check_profile_terms(profile: Profile) -> tuple[list[CostTerm], list[str]]:
             problem = _problem(term, batch, scenes, profile)
             if problem:
                 problems.append(problem)
+                break
+    if not problems:  # each term works alone: now their weighted sums (overflow)
+        for batch, scenes in batches.items():
+            try:
+                evaluate_terms(scenes, profile, terms, initial_state(terms, len(scenes), 1.0))
+            except CostTermError as err:
+                problems.append(f"{err} (on the built-in {batch}, N = {len(scenes)})")
                 break
     return list(terms), problems
 

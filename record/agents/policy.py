@@ -242,9 +242,12 @@ class FunctionAgent:
         return NUM_ACTIONS
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        """The function's output for one observation, checked: (K,) finite float64."""
+        """The function's output for one observation, checked: (K,) finite float64.
+
+        The function gets its own copy of ``obs``: one that changes it in place never changes
+        the observation that is logged or decided on."""
         try:
-            raw = self.function(obs)
+            raw = self.function(np.array(obs, copy=True))
         except (Exception, SystemExit) as err:  # the user's code may raise (or exit) anything
             what = (f"called sys.exit({err.code!r})" if isinstance(err, SystemExit)
                     else f"raised {type(err).__name__}: {err}")

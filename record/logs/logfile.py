@@ -136,7 +136,8 @@ class LogWriter:
     has more: the new episodes go to a hidden temporary file beside it (locked, created with
     ``O_EXCL``) that replaces the old ``.partial`` in one rename once it holds more finished
     episodes than the old one (or when the log is complete). Stopped before that, the new file
-    is deleted and the old ``.partial`` stays as it was. A symlink or a non-regular file at the
+    is deleted and the old ``.partial`` stays as it was. A run stopped by an error or a signal
+    before its first episode leaves no ``.partial``. A symlink or a non-regular file at the
     ``.partial`` name is refused (never written through).
 
     Raises:
@@ -274,6 +275,8 @@ class LogWriter:
         finally:
             if self._temporary is not None:  # fewer episodes than the old .partial: keep that
                 self._temporary.unlink(missing_ok=True)
+            elif exc_type is not None and self._written == 0 and not self._complete:
+                self.partial.unlink(missing_ok=True)  # stopped before any episode: no file
             self._stream.close()
             self._claim.close()
 
