@@ -52,6 +52,7 @@ from scps.terms import (
     BUILTIN_TERMS,
     BuiltinTerm,
     CostTerm,
+    CostTermError,
     CustomTerm,
     TermKind,
     builtin_names,

@@ -70,15 +70,15 @@ def check_writable(path: Path) -> None:
             symlink loop; its directory does not exist; its name is too long.
     """
     path = Path(path)
-    if path.is_dir():
-        raise ScpsError(f"{path}: is a directory, expected a file name")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise ScpsError(f"{path}: directory {parent} does not exist")
+    check_name_fits(path)
+    if path.is_dir():
+        raise ScpsError(f"{path}: is a directory, expected a file name")
     kind = output_kind(path)
     if kind in ("block device", "socket"):
         raise ScpsError(f"{path}: is a {kind}; refusing to write to it")
-    check_name_fits(path)
 
 
 def output_kind(path: Path) -> str:

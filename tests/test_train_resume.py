@@ -30,7 +30,7 @@ class _Bomb:
         self.marker = marker
 
     def __reduce__(self) -> tuple[object, tuple[str, str]]:
-        return (Path.write_text, (str(self.marker), "ran"))  # type: ignore[return-value]
+        return (Path.write_text, (str(self.marker), "ran"))
 
 
 @pytest.fixture()

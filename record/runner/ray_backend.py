@@ -10,8 +10,8 @@ What travels to the workers: one object in Ray's object store (``ray.put``, once
 the bytes of every model, profile and environment file the tasks name, so workers need no shared
 filesystem; each worker writes them to its user's private folder (:func:`cache_folder`,
 0700, owner checked) under their sha256, and checks the sha256 of a cached file every time before
-using it, so a file planted or changed there is never used. Shipped profile and environment names travel as names (every worker has the same
-``scps`` installed). A profile whose custom terms import Python modules needs those modules
+using it, so a file planted or changed there is never used. Shipped profile and environment
+names travel as names (every worker has the same ``scps`` installed). A profile whose custom terms import Python modules needs those modules
 importable on the workers too (installed, or Ray's ``runtime_env``): they are code, not data.
 
 Jobs are grouped into chunks of consecutive episodes of one log (one ``ray.remote`` call each),
@@ -22,6 +22,7 @@ Ray (``max_retries``); the chunk is recomputed from its seeds, so nothing is los
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
@@ -111,10 +112,8 @@ def cache_folder() -> Path:
             user could have planted files in it).
     """
     folder = Path(tempfile.gettempdir()) / f"scps-ray-{os.getuid()}"
-    try:
+    with contextlib.suppress(FileExistsError):
         os.mkdir(folder, 0o700)
-    except FileExistsError:
-        pass
     info = os.lstat(folder)
     if not stat.S_ISDIR(info.st_mode) or info.st_uid != os.getuid() or info.st_mode & 0o077:
         what = ("a symlink" if stat.S_ISLNK(info.st_mode) else
