@@ -12,7 +12,8 @@ filesystem; each worker writes them to its user's private folder (:func:`cache_f
 0700, owner checked) under their sha256, and checks the sha256 of a cached file every time before
 using it, so a file planted or changed there is never used. Shipped profile and environment
 names travel as names (every worker has the same ``scps`` installed). A profile whose custom
-terms import Python modules needs those modules importable on the workers too (installed, or Ray's ``runtime_env``): they are code, not data.
+terms import Python modules needs those modules importable on the workers too (installed, or
+Ray's ``runtime_env``): they are code, not data.
 
 Jobs are grouped into chunks of consecutive episodes of one log (one ``ray.remote`` call each),
 so the scheduling cost is amortised over several episodes; at most ``2 x CPUs`` chunks are in
