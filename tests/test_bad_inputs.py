@@ -177,7 +177,7 @@ CASES: list[tuple[list[str], str]] = [
     (_record("--out", "x.mcap", "--experiments", "2"), "one experiment"),
     # analyze
     (["analyze", "nothing"], "no such file or directory"),
-    (["analyze", "{log}", "--resamples", "5"], "--resamples must be >= 100"),
+    (["analyze", "{log}", "--resamples", "5"], "--resamples must be in 100..100000"),
     (["analyze", "{log}", "--json", "."], "is a directory"),
     (["analyze", "{log}", "--tables", "pf0.json"], "is a file, expected a directory"),
     (["analyze", "{log}", "--profile", "deep.toml"], "nested too deeply"),
