@@ -135,7 +135,7 @@ def _check_outputs(args: argparse.Namespace, inputs: list[Path]) -> None:
     """Fail before any work on an output file that is an input or cannot be written, or an
     output directory that is an existing file."""
     from scps.errors import ScpsError
-    from scps.outputs import is_mcap, refuse_inputs
+    from scps.outputs import is_mcap, refuse_inputs, same_file
 
     if args.json is not None and args.json.is_dir():
         raise ScpsError(f"--json {args.json}: is a directory, expected a file name")
@@ -147,6 +147,13 @@ def _check_outputs(args: argparse.Namespace, inputs: list[Path]) -> None:
         if directory is not None and directory.exists() and not directory.is_dir():
             raise ScpsError(f"--{option.replace('_', '-')} {directory}: is a file, expected a "
                             "directory")
+    export = args.export_dataset
+    if export is not None:  # the dataset directory is replaced as a whole: nothing else in it
+        for option, path in (("json", args.json and args.json.parent), ("tables", args.tables),
+                             ("figures", args.figures)):
+            if path is not None and same_file(Path(path), export):
+                raise ScpsError(f"--{option} would write into --export-dataset {export}, which "
+                                "is replaced as a whole; give it another directory")
 
 
 def command_line(args: argparse.Namespace) -> str:

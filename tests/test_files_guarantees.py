@@ -218,6 +218,16 @@ def test_an_export_killed_mid_write_leaves_the_previous_dataset_readable(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["D", "logs"]
 
 
+def test_outputs_inside_the_dataset_directory_are_refused_first(
+        recorded_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    export = tmp_path / "D"
+    _one_line_exit_2(capsys, ["analyze", str(recorded_log), "--export-dataset", str(export),
+                              "--tables", str(export)], "--tables would write into")
+    _one_line_exit_2(capsys, ["analyze", str(recorded_log), "--export-dataset", str(export),
+                              "--json", str(export / "r.json")], "--json would write into")
+    assert not export.exists()
+
+
 # ----------------------------------------------------------------------------- item 10: user code
 def test_a_policy_that_changes_obs_in_place_does_not_change_the_observation() -> None:
     from record.agents.policy import FunctionAgent
