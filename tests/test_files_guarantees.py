@@ -295,7 +295,8 @@ def test_profiles_check_catches_a_term_that_writes_the_context_or_overflows(
     (["replay", "LOG", "--episodes", "0-2000000000"], "selects more than 100000 episodes"),
     (["analyze", "LOG", "--resamples", "100000000"], "--resamples must be in 100..100000"),
     (["record", "--experiments", "100000000"], "--experiments must be in 1..1000"),
-    (["train", "--n-envs", "100000"], "--n-envs must be at most"),
+    (["train", "--n-envs", "100000"], "--n-envs must be in 1..4096"),
+    (["train", "--n-envs", "4000", "--sim", "highway-env"], "with highway-env (four subprocesses"),
     (["profiles", "check", "/dev/zero"], "profile '/dev/zero' is a device"),
 ])
 def test_sizes_are_bounded_with_the_bound_in_the_message(
