@@ -17,7 +17,7 @@ from record.logs.logfile import EpisodeRecord
 from record.logs.metadata import policy_period_s
 from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS
 from record.runner.config import RunConfig, Task, episode_seed
-from record.runner.supervised import SupervisedPolicy, policy_dt_s
+from record.runner.supervised import SupervisedPolicy, agent_outputs, policy_dt_s, row_decision
 from record.sim.scenes import (
     batch_scene_columns,
     check_scene_env,
@@ -180,6 +180,12 @@ class EpisodeSteps:
         """The supervised decision in the current state; returns the action to execute."""
         decision = self.policy.decide(obs, scenes_from_columns(scene), rng=self.rng,
                                       state=self.state)
+        return self.take(decision, obs, scene, speed)
+
+    def take(self, decision: Decision, obs: np.ndarray, scene: dict[str, np.ndarray],
+             speed: float) -> int:
+        """Log ``decision``, taken in the current state (in :attr:`state`, observation ``obs``,
+        ragged ``scene`` columns, ego ``speed``); returns the action to execute."""
         self._next_state = decision.next_state
         fields = decision_fields(decision)
         fields.update(observation=np.asarray(obs, dtype=np.float32), scene=scene,
@@ -225,9 +231,86 @@ def simulate_episode(env: Any, agent: Any, supervisor: Supervisor, task: Task,
     return steps.record()
 
 
+def decide_row(steps: EpisodeSteps, batch: Decision, index: int, obs: np.ndarray,
+               scene: dict[str, np.ndarray], speed: float) -> int:
+    """One row's step of a batched frame: state ``index`` of the batched ``decision``, its
+    action drawn with the episode's own generator under ``--sample`` (:func:`row_decision`),
+    logged by the row's :class:`EpisodeSteps`; returns the action to execute."""
+    return steps.take(row_decision(batch, index, steps.rng), obs, scene, speed)
+
+
+def decide_frame(rows: Sequence[tuple[int, EpisodeSteps]], obs: np.ndarray,
+                 scenes: Sequence[dict[str, np.ndarray]], speeds: np.ndarray) -> dict[int, int]:
+    """The actions of a frame's active rows, decided in one agent call and one
+    :meth:`scps.Supervisor.decide_batch` call per (agent, supervisor) among them.
+
+    Bit-identical to :meth:`EpisodeSteps.decide` row by row (:func:`decide_frame_rowwise`, the
+    slow reference): every state's decision depends on that state alone.
+
+    Args:
+        rows: (simulator row, its episode) of every active row.
+        obs: (B, ...) the frame's observations, indexed by simulator row.
+        scenes: per active row (in ``rows``' order), its ragged scene columns.
+        speeds: (B,) the egos' speeds, indexed by simulator row.
+
+    Returns:
+        simulator row -> action to execute.
+    """
+    groups: dict[tuple[int, int], list[int]] = {}
+    for position, (_, steps) in enumerate(rows):
+        key = (id(steps.policy.agent), id(steps.supervisor))
+        groups.setdefault(key, []).append(position)
+    actions: dict[int, int] = {}
+    for positions in groups.values():
+        first = rows[positions[0]][1]
+        sim_rows = [rows[p][0] for p in positions]
+        outputs = agent_outputs(first.policy.agent, obs[sim_rows])
+        scene = scenes_from_columns(_concatenate([scenes[p] for p in positions]))
+        batch = first.supervisor.decide_batch(scene, **{first.policy.agent.output: outputs})
+        for index, position in enumerate(positions):
+            row, steps = rows[position]
+            actions[row] = decide_row(steps, batch, index, obs[row], scenes[position],
+                                      float(speeds[row]))
+    return actions
+
+
+def decide_frame_rowwise(rows: Sequence[tuple[int, EpisodeSteps]], obs: np.ndarray,
+                         scenes: Sequence[dict[str, np.ndarray]],
+                         speeds: np.ndarray) -> dict[int, int]:
+    """:func:`decide_frame` one state at a time (:meth:`EpisodeSteps.decide`): the slow
+    reference the batched frame is tested against."""
+    return {row: steps.decide(obs[row], scene, float(speeds[row]))
+            for (row, steps), scene in zip(rows, scenes, strict=True)}
+
+
+def _concatenate(columns: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Ragged scene columns of several states, one after the other."""
+    return {name: np.concatenate([c[name] for c in columns]) for name in columns[0]}
+
+
 def simulate_batch(sim: Any, jobs: Sequence[tuple[Task, int]], policy_for: Callable[[Task], Any],
-                   supervisor_for_task: Callable[[Task], Supervisor]) -> Iterator[EpisodeRecord]:
+                   supervisor_for_task: Callable[[Task], Supervisor], *,
+                   batched: bool = True) -> Iterator[EpisodeRecord]:
     """Run episodes B at a time in a :class:`record.sim.batchsim.BatchHighway`; records in job order.
+
+    :func:`simulate_batch_finished` with its records put back in the order of ``jobs``.
+    """
+    finished: dict[int, EpisodeRecord] = {}
+    next_out = 0
+    for index, record in simulate_batch_finished(sim, jobs, policy_for, supervisor_for_task,
+                                                 batched=batched):
+        finished[index] = record
+        while next_out in finished:
+            yield finished.pop(next_out)
+            next_out += 1
+
+
+def simulate_batch_finished(sim: Any, jobs: Sequence[tuple[Task, int]],
+                            policy_for: Callable[[Task], Any],
+                            supervisor_for_task: Callable[[Task], Supervisor], *,
+                            batched: bool = True) -> Iterator[tuple[int, EpisodeRecord]]:
+    """Run episodes B at a time in a :class:`record.sim.batchsim.BatchHighway`, each record as
+    soon as its episode ends.
 
     Every row runs one episode at a time exactly as :func:`simulate_episode` would (the same
     seed, decisions and fields); a row whose episode ends is reset with the next job's seed.
@@ -237,15 +320,16 @@ def simulate_batch(sim: Any, jobs: Sequence[tuple[Task, int]], policy_for: Calla
         jobs: (task, episode) pairs, all of that environment.
         policy_for: the policy of a task.
         supervisor_for_task: the supervisor of a task.
+        batched: decide each frame's rows together (:func:`decide_frame`); False decides them
+            one at a time (:func:`decide_frame_rowwise`, the reference: the same records).
 
     Yields:
-        One :class:`EpisodeRecord` per job, in the order of ``jobs``.
+        ``(position in jobs, record)`` per job, in the order the episodes end.
     """
     dt_s = policy_period_s(sim.config)
     queue = iter(enumerate(jobs))
     rows: list[tuple[int, EpisodeSteps] | None] = [None] * sim.batch
-    finished: dict[int, EpisodeRecord] = {}
-    next_out = 0
+    decide = decide_frame if batched else decide_frame_rowwise
 
     def start(row: int) -> int | None:
         """Give ``row`` the next job; its reset seed, or None when no job is left."""
@@ -265,21 +349,18 @@ def simulate_batch(sim: Any, jobs: Sequence[tuple[Task, int]], policy_for: Calla
 
     obs = restart(list(range(sim.batch)))
     while obs is not None and any(item is not None for item in rows):
+        active = [(row, item[1]) for row, item in enumerate(rows) if item is not None]
+        scenes = [batch_scene_columns(sim, row) for row, _ in active]
         actions = np.zeros(sim.batch, dtype=np.int64)
-        for row, item in enumerate(rows):
-            if item is not None:
-                actions[row] = item[1].decide(obs[row], batch_scene_columns(sim, row),
-                                              sim.speed[row, 0])
+        for row, action in decide(active, obs, scenes, sim.speed[:, 0]).items():
+            actions[row] = action
         obs, reward, terminated, truncated, info = sim.step(actions)
         ended = []
         for row, item in enumerate(rows):
             if item is not None and item[1].outcome(reward[row], terminated[row], truncated[row],
                                                     info["crashed"][row]):
-                finished[item[0]] = item[1].record()
+                yield item[0], item[1].record()
                 ended.append(row)
         if ended:
             reset_obs = restart(ended)
             obs = obs if reset_obs is None else reset_obs
-        while next_out in finished:
-            yield finished.pop(next_out)
-            next_out += 1

@@ -11,8 +11,9 @@ advances it after every decision.
 
 from __future__ import annotations
 
+import dataclasses
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -22,7 +23,7 @@ from record.logs.metadata import policy_period_s
 from record.sim.scenes import scene_from_env
 from scps.history import EpisodeState
 from scps.scene import SceneBatch
-from scps.supervisor import Decision, Supervisor
+from scps.supervisor import NUM_ACTIONS, Decision, Supervisor
 
 
 def policy_dt_s(env: Any) -> float:
@@ -117,6 +118,46 @@ class SupervisedPolicy:
             self.state = decision.next_state
         return decision
 
+    def decide_batch(self, obs: np.ndarray, scenes: SceneBatch,
+                     rng: np.random.Generator | Sequence[np.random.Generator | None] | None = None
+                     ) -> Decision:
+        """The supervised decisions for B observations in the B states of ``scenes``, in one
+        agent call and one :meth:`scps.Supervisor.decide_batch` call; ``decision[i]`` equals
+        :meth:`decide` of state i bit for bit.
+
+        Args:
+            obs: (B, ...) observations (e.g. a vector environment's).
+            scenes: the B states (:func:`scene_batch_from_envs` for a list of live envs).
+            rng: None (the policy's own generator, or arg-maxes), one generator drawing the B
+                actions in order, or one generator (or None: arg-max) per state, as
+                :meth:`decide` with that state's generator would draw.
+        """
+        obs = np.asarray(obs)
+        if len(obs) != len(scenes):
+            raise ValueError(f"decide_batch: {len(obs)} observations for {len(scenes)} states")
+        outputs = agent_outputs(self.agent, obs)
+        chosen = self.rng if rng is None else rng
+        per_state = chosen if isinstance(chosen, Sequence) else None
+        if per_state is not None and len(per_state) != len(scenes):
+            raise ValueError(f"decide_batch: {len(per_state)} generators for {len(scenes)} states")
+        batch = self.supervisor.decide_batch(
+            scenes, rng=None if per_state is not None else chosen,
+            **{self.agent.output: outputs})
+        if per_state is None:
+            return batch
+        return stack_decisions([row_decision(batch, i, g) for i, g in enumerate(per_state)])
+
+    def act_batch(self, obs: np.ndarray, envs: Sequence[Any]) -> tuple[np.ndarray, Decision]:
+        """The supervised actions in B live environments (e.g. ``SyncVectorEnv.envs``), in
+        one batched decision; ``obs`` (B, ...) their observations. Each env's LogRecorder, if
+        it has one, gets its state's decision."""
+        decision = self.decide_batch(obs, scene_batch_from_envs(envs))
+        for index, env in enumerate(envs):
+            recorder = _find_recorder(env)
+            if recorder is not None:
+                recorder.observe_decision(decision[index])
+        return np.asarray(decision.action, dtype=np.int64), decision
+
     def act(self, obs: np.ndarray, env: Any) -> tuple[int, Decision]:
         """The supervised action in ``env``'s current state (scene read off the live env).
 
@@ -153,3 +194,50 @@ def _find_recorder(env: Any) -> Any:
             return env
         env, seen = getattr(env, "env", None), seen + 1
     return None
+
+
+def row_decision(batch: Decision, index: int, rng: np.random.Generator | None) -> Decision:
+    """State ``index`` of a batch decided with arg-maxes, as :meth:`scps.Supervisor.decide`
+    with generator ``rng`` decides it alone: the same fields, the action drawn with ``rng`` from
+    the state's final distribution when ``rng`` is given (the supervisor's own draw)."""
+    decision = batch[index]
+    if rng is None:
+        return decision
+    action = int(rng.choice(NUM_ACTIONS, p=decision.probs))
+    return dataclasses.replace(decision, action=action)
+
+
+def stack_decisions(decisions: Sequence[Decision]) -> Decision:
+    """B single decisions as one batched :class:`scps.Decision` (the inverse of indexing)."""
+    first = decisions[0]
+    fields: dict[str, Any] = {}
+    for item in dataclasses.fields(first):
+        values = [getattr(d, item.name) for d in decisions]
+        if isinstance(values[0], dict):
+            fields[item.name] = {k: np.stack([v[k] for v in values]) for k in values[0]}
+        else:
+            fields[item.name] = np.stack([np.asarray(v) for v in values])
+    fields["action"] = fields["action"].astype(np.int64)
+    return Decision(**fields)
+
+
+def scene_batch_from_envs(envs: Sequence[Any]) -> SceneBatch:
+    """The current states of B live highway-env environments as one B-state scene."""
+    from record.sim.scenes import check_scene_env, live_scene_columns, scenes_from_columns
+
+    columns = []
+    for env in envs:
+        check_scene_env(env)
+        columns.append(live_scene_columns(env))
+    return scenes_from_columns({name: np.concatenate([c[name] for c in columns])
+                                for name in columns[0]})
+
+
+def agent_outputs(agent: Any, obs: np.ndarray) -> np.ndarray:
+    """(n, K) outputs of ``agent`` for n observations: one forward pass of a
+    :class:`record.agents.policy.QPolicy` (whose rows equal its one-row passes bit for bit: its
+    layers sum each row in a fixed order), one call per observation, in order, of any other
+    agent (a user's function takes one observation)."""
+    if isinstance(agent, QPolicy):
+        return np.asarray(agent(obs), dtype=np.float64).reshape(len(obs), agent.n_actions)
+    return np.stack([np.asarray(agent(row), dtype=np.float64) for row in obs])
