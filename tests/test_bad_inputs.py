@@ -261,8 +261,6 @@ def test_library_errors_name_fields(short_env: Path, tmp_path: Path) -> None:
         field, message = field_of(run_tasks, [], workers=workers)
         assert field == "workers" and message.startswith("workers must be an integer")
     assert field_of(run_tasks, [], backend="slurm")[0] == "backend"
-    assert field_of(run_tasks, [], backend="ray", sim="batch") == (
-        "sim", "sim batch is not available with backend ray (Ray runs highway-env)")
     assert field_of(uses_batch, "in-distribution", "fast")[0] == "sim"
     assert field_of(load_function, "nocolon")[0] == "policy"
     assert field_of(load_function, "json:dumps", "logits")[0] == "policy_output"
@@ -298,13 +296,13 @@ def test_worker_pool_is_capped_by_the_episodes(tiny_model: Path, short_env: Path
     import record.runner.run as run
 
     used: list[int] = []
-    original = run._episode_results
+    original = run.local_executor
 
-    def spy(jobs: Any, workers: int, *rest: Any) -> Any:
+    def spy(workers: int, **kwargs: Any) -> Any:
         used.append(workers)
-        return original(jobs, workers, *rest)
+        return original(workers, **kwargs)
 
-    monkeypatch.setattr(run, "_episode_results", spy)
+    monkeypatch.setattr(run, "local_executor", spy)
     config = RunConfig(env=str(short_env), model=tiny_model, episodes=1)
     run.run_tasks([Task(config, 0, tmp_path / "a.mcap")], workers=6, progress=False)
     assert used == [1]

@@ -194,9 +194,11 @@ def test_every_path_that_runs_highway_env_leaves_it_alone(tiny_model: Path,
     assert not fastsim.installed() and _highway_envs_own()
 
 
-def _fastsim_installed(job: Any) -> bool:
-    """A stand-in for ``record.runner.run.simulate`` in pool workers: whether the patches are in."""
-    return fastsim.installed()
+def _fastsim_installed(unit: Any) -> Any:
+    """A stand-in for ``record.runner.work.run_unit`` in pool workers: whether the patches are
+    in, for each job of the unit."""
+    for position, _, _ in unit.jobs:
+        yield position, fastsim.installed()
 
 
 def test_pool_workers_and_training_subprocesses_copy_the_callers_state(
@@ -204,12 +206,15 @@ def test_pool_workers_and_training_subprocesses_copy_the_callers_state(
     import pickle
 
     import record.agents.train as train_module
-    import record.runner.run as run
+    from record.runner.executors import ProcessPool
+    from record.runner.work import plan_units
 
-    monkeypatch.setattr(run, "simulate", _fastsim_installed)  # pickled by name: this module's
     jobs = [(Task(RunConfig(), 0, Path("x.mcap")), e) for e in range(2)]
+    units = plan_units(jobs, "highway-env", slots=2, single_size=1)
     with fastsim.patched():
-        assert list(run._episode_results(jobs, 2, "highway-env")) == [True, True]
+        pool = ProcessPool(2, fast_sim=fast_sim_installed(),
+                           runner=f"{__name__}:_fastsim_installed")
+        assert sorted(pool.results(units)) == [(0, True), (1, True)]
     factories: list[Any] = []
     monkeypatch.setattr("stable_baselines3.common.env_util.make_vec_env",
                         lambda factory, **kwargs: factories.append((factory, kwargs)))
@@ -267,7 +272,7 @@ def test_commands_install_it_for_their_run_unless_disabled(
 
 
 def test_worker_processes_run_highway_env_as_their_parent() -> None:
-    from record.runner.run import _init_worker
+    from record.runner.work import init_worker as _init_worker
 
     _init_worker(True)
     assert fastsim.installed()

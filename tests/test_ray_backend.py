@@ -16,17 +16,15 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
 from mcap.reader import NonSeekingReader
 
 from record.runner.config import RunConfig, Task, task_path
-from record.runner.ray_backend import Chunk, chunk_jobs, chunk_size
+from record.runner.ray_backend import chunk_size
 from record.runner.run import run_tasks
 
 ray = pytest.importorskip("ray", reason="the Ray backend's tests need ray (pip install -e '.[ray]')")
 
-WORKER_TITLE = b"ray::simulate_chunk"
+WORKER_TITLE = b"ray::simulate_unit"
 
 
 def payloads(path: Path) -> list[tuple[str, bytes]]:
@@ -50,31 +48,21 @@ def _tasks(root: Path, model: Path, env: Path, episodes: int = 3) -> list[Task]:
             for k in range(2)]
 
 
-@given(st.lists(st.tuples(st.integers(0, 3), st.integers(0, 5)), max_size=40), st.integers(1, 4))
-def test_chunks_expand_back_to_the_jobs(raw: list[tuple[int, int]], size: int) -> None:
-    tasks = [Task(RunConfig(episodes=6), k, Path(f"exp{k}.mcap")) for k in range(4)]
-    jobs = [(tasks[t], e) for t, e in raw]
-    chunks = chunk_jobs(jobs, size)
-    assert [(c.task, c.first + i) for c in chunks for i in range(c.count)] == jobs
-    assert all(1 <= c.count <= size for c in chunks)
-
-
-def test_chunks_join_only_consecutive_episodes_of_one_task() -> None:
-    a, b = (Task(RunConfig(), k, Path(f"{k}.mcap")) for k in range(2))
-    jobs = [(a, 0), (a, 1), (a, 2), (b, 0), (a, 3), (a, 5)]
-    assert chunk_jobs(jobs, 2) == [Chunk(a, 0, 2), Chunk(a, 2, 1), Chunk(b, 0, 1), Chunk(a, 3, 1),
-                                   Chunk(a, 5, 1)]
+def test_highway_env_units_are_about_four_per_cpu() -> None:
     assert chunk_size(15000, 64) == 59 and chunk_size(3, 8) == 1
 
 
+@pytest.mark.parametrize("sim", ["batch", "highway-env"])
 def test_ray_logs_hold_the_local_payloads(local_ray: None, tmp_path: Path, tiny_model: Path,
-                                          short_env: Path) -> None:
+                                          short_env: Path, sim: str) -> None:
+    """The batch simulator and highway-env on Ray: the local backend's logs, byte for byte."""
     local = _tasks(tmp_path / "local", tiny_model, short_env)
     remote = _tasks(tmp_path / "ray", tiny_model, short_env)
     run_tasks(local, workers=1, progress=False)
-    run_tasks(remote, workers=2, progress=False, backend="ray")
+    run_tasks(remote, workers=2, progress=False, backend="ray", sim=sim)
     for a, b in zip(local, remote, strict=True):
         assert payloads(a.path) == payloads(b.path)
+        assert a.path.read_bytes() == b.path.read_bytes()
 
 
 def _kill_first_worker(killed: list[int], stop: threading.Event) -> None:

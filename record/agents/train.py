@@ -166,7 +166,7 @@ def _make_vec_env(config: TrainConfig, sim: str = "auto") -> Any:
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-    from record.runner.run import uses_batch
+    from record.runner.work import uses_batch
     from record.sim.envs import ENV_ID
     from record.sim.vecenv import BatchHighwayVecEnv
 

@@ -15,10 +15,12 @@ names travel as names (every worker has the same ``scps`` installed). A profile 
 terms import Python modules needs those modules importable on the workers too (installed, or
 Ray's ``runtime_env``): they are code, not data.
 
-Jobs are grouped into chunks of consecutive episodes of one log (one ``ray.remote`` call each),
-so the scheduling cost is amortised over several episodes; at most ``2 x CPUs`` chunks are in
-flight, and results are consumed in submission order. A worker that dies mid-chunk is retried by
-Ray (``max_retries``); the chunk is recomputed from its seeds, so nothing is lost or duplicated.
+Jobs are cut into units (:func:`record.runner.work.plan_units`): up to a few hundred episodes of
+one environment for the batch simulator, consecutive episodes for highway-env, so the scheduling
+cost is amortised. Each unit is one Ray generator task that streams back every episode as it
+ends (a log reaches its file as it would locally); at most ``2 x CPUs`` units are in flight. A
+worker that dies mid-unit is retried by Ray (``max_retries``); the unit is recomputed from its
+seeds, and an episode that arrives twice is taken once, so nothing is lost or duplicated.
 """
 
 from __future__ import annotations
@@ -32,12 +34,12 @@ import stat
 import tempfile
 from collections import deque
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from record.logs.logfile import EpisodeRecord
 from record.runner.config import RunConfig, Task
+from record.runner.work import WorkUnit
 from record.sim.envs import NAMED_ENVS
 from scps.errors import ScpsError
 from scps.profiles import shipped_profiles
@@ -48,41 +50,9 @@ MAX_RETRIES = 3
 IN_FLIGHT_PER_CPU = 2
 INSTALL_HINT = "the Ray backend needs Ray: pip install 'scps[ray]' (in a checkout: pip install -e \".[ray]\")"
 
-Job = tuple[Task, int]
-
-
-@dataclass(frozen=True)
-class Chunk:
-    """Consecutive episodes ``first .. first + count - 1`` of one task."""
-
-    task: Task
-    first: int
-    count: int
-
-
-def chunk_jobs(jobs: Sequence[Job], size: int) -> list[Chunk]:
-    """Group consecutive episodes of the same task into chunks of at most ``size`` episodes.
-
-    Args:
-        jobs: ``(task, episode)`` pairs in the order the driver writes them.
-        size: largest chunk (>= 1).
-
-    Returns:
-        Chunks that, expanded in order, give back ``jobs`` exactly.
-    """
-    chunks: list[Chunk] = []
-    for task, episode in jobs:
-        last = chunks[-1] if chunks else None
-        if (last is not None and last.task == task and last.first + last.count == episode
-                and last.count < size):
-            chunks[-1] = Chunk(task, last.first, last.count + 1)
-        else:
-            chunks.append(Chunk(task, episode, 1))
-    return chunks
-
-
 def chunk_size(n_jobs: int, cpus: int) -> int:
-    """Episodes per chunk: about four chunks per CPU, so the cluster stays busy to the end."""
+    """Episodes per highway-env unit: about four units per CPU, so the cluster stays busy to
+    the end."""
     return max(1, -(-n_jobs // (4 * max(1, cpus))))
 
 
@@ -169,16 +139,21 @@ def localise(config: RunConfig, files: dict[str, bytes]) -> RunConfig:
                         env=local(config.env))
 
 
-def simulate_chunk(chunk: Chunk, files: dict[str, bytes],
-                   fast_sim: bool = False) -> tuple[list[EpisodeRecord], dict[str, str]]:
-    """Simulate one chunk on this worker (highway-env patched by ``record.sim.fastsim`` as the
-    driver has it: ``fast_sim``); also return the worker's package versions."""
-    from record.runner.run import _init_worker, package_versions, simulate
+def simulate_unit(unit: WorkUnit, files: dict[str, bytes],
+                  fast_sim: bool = False) -> Iterator[Any]:
+    """Simulate one unit on this worker (highway-env patched by ``record.sim.fastsim`` as the
+    driver has it: ``fast_sim``): first yield the worker's package versions, then every
+    ``(position, record)`` as its episode ends (a Ray generator task)."""
+    from record.runner.provenance import package_versions
+    from record.runner.work import init_worker, run_unit
 
-    _init_worker(fast_sim)
-    task = Task(localise(chunk.task.config, files), chunk.task.experiment, chunk.task.path)
-    records = [simulate((task, episode)) for episode in range(chunk.first, chunk.first + chunk.count)]
-    return records, {**package_versions(), **numeric_identity()}
+    init_worker(fast_sim)
+    yield {**package_versions(), **numeric_identity()}
+    local = {}
+    for _, task, _ in unit.jobs:
+        if task not in local:
+            local[task] = Task(localise(task.config, files), task.experiment, task.path)
+    yield from run_unit(WorkUnit(tuple((p, local[t], e) for p, t, e in unit.jobs), unit.batched))
 
 
 def numeric_identity() -> dict[str, str]:
@@ -199,11 +174,21 @@ def import_ray() -> Any:
     return ray
 
 
-def check_reachable(address: str, timeout_s: float = 5.0) -> None:
-    """Fail in seconds, not minutes, when nothing listens at a ``[ray://]host:port`` address.
+#: what an HTTP/2 (gRPC) client sends first: the connection preface and an empty SETTINGS frame
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
 
-    Ray itself retries an unreachable head for a long time; ``auto`` (the address of the cluster
-    this machine belongs to) is left to Ray.
+
+def check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail in seconds, not minutes, when nothing answers at a ``[ray://]host:port`` address.
+
+    Ray itself retries an unreachable head for a long time, and waits with no end on a TCP
+    listener that never speaks; both of Ray's endpoints (the GCS and the Ray client server) are
+    gRPC servers, which send their HTTP/2 SETTINGS frame as soon as a connection opens, so an
+    address that sends nothing within ``timeout_s`` is refused here. ``auto`` (the address of
+    the cluster this machine belongs to) is left to Ray.
+
+    Raises:
+        ScpsError: a malformed address, nothing listening, or a listener that does not answer.
     """
     if address == "auto":
         return
@@ -211,9 +196,16 @@ def check_reachable(address: str, timeout_s: float = 5.0) -> None:
     if not host or not port.isdigit():
         raise ScpsError(f"Ray address {address!r} is not [ray://]HOST:PORT or auto")
     try:
-        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+        with socket.create_connection((host, int(port)), timeout=timeout_s) as connection:
+            connection.sendall(_HTTP2_PREFACE)
+            answer = connection.recv(9)
+    except TimeoutError:
+        raise ScpsError(f"the Ray cluster at {address!r} does not answer: a connection opens "
+                        f"but nothing comes back within {timeout_s:g} s") from None
     except OSError as err:
         raise ScpsError(f"cannot reach the Ray cluster at {address!r}: {err}") from None
+    if not answer:
+        raise ScpsError(f"the Ray cluster at {address!r} closed the connection without an answer")
 
 
 def _start(ray: Any, address: str | None, workers: int) -> bool:
@@ -249,66 +241,88 @@ def _check_versions(worker: dict[str, str], driver: dict[str, str]) -> None:
                         "the logs would not be reproducible")
 
 
-def _get(ray: Any, ref: Any, chunk: Chunk) -> tuple[list[EpisodeRecord], dict[str, str]]:
+def _get(ray: Any, ref: Any, unit: WorkUnit) -> Any:
     try:
-        result: tuple[list[EpisodeRecord], dict[str, str]] = ray.get(ref)
+        return ray.get(ref)
     except ray.exceptions.RayTaskError as err:
         cause = err.cause if isinstance(err.cause, Exception) else err
         if isinstance(cause, ScpsError):
             raise ScpsError(str(cause)) from None
-        raise ScpsError(f"a Ray task failed on {chunk.task.path} episodes {chunk.first}.."
-                        f"{chunk.first + chunk.count - 1}: {type(cause).__name__}: {cause}") from None
+        raise ScpsError(f"a Ray task failed on {unit.describe()}: "
+                        f"{type(cause).__name__}: {cause}") from None
     except ray.exceptions.RayError as err:
-        raise ScpsError(f"Ray lost the task for {chunk.task.path} episodes {chunk.first}.."
-                        f"{chunk.first + chunk.count - 1} after {MAX_RETRIES} retries: "
+        raise ScpsError(f"Ray lost the task for {unit.describe()} after {MAX_RETRIES} retries: "
                         f"{str(err).splitlines()[0]}") from None
-    return result
 
 
-def ray_episode_results(jobs: Sequence[Job], *, workers: int,
-                        address: str | None = None) -> Iterator[EpisodeRecord]:
-    """The episode records of ``jobs``, in order, simulated as Ray tasks.
+class RayExecutor:
+    """Units as Ray generator tasks (:class:`record.runner.executors.Executor`).
 
-    Ray is started (or reached) before this returns, so a run that cannot get a cluster stops
-    before any output file exists; the simulation starts when the iterator is first advanced.
+    Ray is started (or reached) on construction, so a run that cannot get a cluster stops
+    before any output file exists (and before any progress bar).
 
     Args:
-        jobs: ``(task, episode)`` pairs, in the order the driver writes them.
         workers: CPUs of the local Ray instance started when ``address`` is None.
         address: an existing cluster (``ray://host:10001``, ``host:6379`` or ``auto``).
 
     Raises:
-        ScpsError: Ray missing or unreachable, a task failing, mismatched worker packages.
+        ScpsError: Ray missing or unreachable.
     """
-    if not jobs:
-        return iter(())
-    ray = import_ray()
-    started = _start(ray, address, workers)
-    return _results(ray, jobs, workers, started)
 
+    def __init__(self, workers: int, address: str | None = None) -> None:
+        self.ray = import_ray()
+        self.started = _start(self.ray, address, workers)
+        self.slots = max(1, int(self.ray.cluster_resources().get("CPU", workers)))
+        self._closed = False
 
-def _results(ray: Any, jobs: Sequence[Job], workers: int, started: bool) -> Iterator[EpisodeRecord]:
-    from record.runner.run import package_versions
-    from record.sim.envs import fast_sim_installed
+    def single_size(self, n_jobs: int) -> int:
+        """Jobs per highway-env unit: about four units per CPU (:func:`chunk_size`)."""
+        return chunk_size(n_jobs, self.slots)
 
-    fast_sim = fast_sim_installed()
-    in_flight: deque[tuple[Chunk, Any]] = deque()
-    try:
-        cpus = int(ray.cluster_resources().get("CPU", workers))
-        files_ref = ray.put(bundle_files([task for task, _ in jobs]))
-        remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(simulate_chunk)
-        pending = deque(chunk_jobs(jobs, chunk_size(len(jobs), cpus)))
-        driver = {**package_versions(), **numeric_identity()}
-        while pending or in_flight:
-            while pending and len(in_flight) < IN_FLIGHT_PER_CPU * cpus:
-                chunk = pending.popleft()
-                in_flight.append((chunk, remote.remote(chunk, files_ref, fast_sim)))
-            chunk, ref = in_flight.popleft()
-            records, versions = _get(ray, ref, chunk)
-            _check_versions(versions, driver)
-            yield from records
-    finally:
-        for _, ref in in_flight:
-            ray.cancel(ref, force=True)
-        if started:
-            ray.shutdown()
+    def results(self, units: Sequence[WorkUnit]) -> Iterator[tuple[int, EpisodeRecord]]:
+        """See :meth:`record.runner.executors.Executor.results`.
+
+        Raises:
+            ScpsError: a task failing, mismatched worker packages.
+        """
+        from record.runner.provenance import package_versions
+        from record.sim.envs import fast_sim_installed
+
+        ray = self.ray
+        in_flight: dict[Any, WorkUnit] = {}
+        try:
+            files_ref = ray.put(bundle_files([task for unit in units for _, task, _ in unit.jobs]))
+            remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(simulate_unit)
+            pending = deque(units)
+            driver = {**package_versions(), **numeric_identity()}
+            fast_sim = fast_sim_installed()
+            seen: set[int] = set()
+            while pending or in_flight:
+                while pending and len(in_flight) < IN_FLIGHT_PER_CPU * self.slots:
+                    unit = pending.popleft()
+                    in_flight[remote.remote(unit, files_ref, fast_sim)] = unit
+                ready, _ = ray.wait(list(in_flight), num_returns=1)
+                for generator in ready:
+                    unit = in_flight[generator]
+                    try:
+                        ref = next(generator)
+                    except StopIteration:
+                        del in_flight[generator]
+                        continue
+                    value = _get(ray, ref, unit)
+                    if isinstance(value, dict):
+                        _check_versions(value, driver)
+                    elif value[0] not in seen:  # a retried unit sends its episodes again
+                        seen.add(value[0])
+                        yield value
+        finally:
+            for generator in in_flight:
+                with contextlib.suppress(Exception):  # already finished or gone
+                    ray.cancel(generator, force=True)
+            self.close()
+
+    def close(self) -> None:
+        """Shut down the Ray instance this executor started (once)."""
+        if self.started and not self._closed:
+            self._closed = True
+            self.ray.shutdown()

@@ -32,8 +32,8 @@ import numpy as np
 
 from record.logs.logfile import LogWriter
 from record.runner.config import AUTHORS_BASE_SEED, RunConfig
+from record.runner.provenance import metadata_record
 from record.runner.rollout import add_outcome, check_custom_names, episode_record, policy_dt_s, state_fields
-from record.runner.run import metadata_record
 from record.runner.supervised import SupervisedPolicy
 from record.sim.scenes import env_name, live_scene_columns, scene_from_env
 from scps.costs import custom_term_names
