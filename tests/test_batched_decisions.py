@@ -5,6 +5,7 @@ the records of deciding them one state at a time (the slow reference), bit for b
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -52,7 +53,7 @@ def test_batched_frames_equal_row_by_row(tiny_model: Path, tiny_ppo: Path, short
     configs = [base, base.with_(method="fixed", sample=True), base.with_(model=tiny_ppo),
                base.with_(policy="tests.test_batched_decisions:_first_obs_sum", sample=True,
                           delta=0.5)]
-    agents = {c: load_agent(c.model) for c in configs[:3]}
+    agents: dict[RunConfig, Any] = {c: load_agent(c.model) for c in configs[:3]}
     agents[configs[3]] = FunctionAgent(_first_obs_sum)
     jobs = [(Task(c, k, Path(f"{n}-{k}.mcap")), e) for n, c in enumerate(configs)
             for k in range(2) for e in range(2)]

@@ -176,3 +176,63 @@ def test_without_ray_the_backend_says_how_to_install_it(tmp_path: Path, tiny_mod
         "scps record: error: the Ray backend needs Ray: pip install 'scps[ray]' "
         "(in a checkout: pip install -e \".[ray]\")"]
     assert not (tmp_path / "out").exists()
+
+
+def test_a_listener_that_never_answers_fails_in_seconds(tmp_path: Path, tiny_model: Path,
+                                                        short_env: Path) -> None:
+    """A TCP listener on 127.0.0.1 that accepts nothing and says nothing: one line within
+    seconds (the progress bar on: no stray bar before the error), no output."""
+    import socket
+
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(8)
+        port = listener.getsockname()[1]
+        start = time.monotonic()
+        result = subprocess.run(
+            [sys.executable, "-m", "scps.cli", "record", "--env", str(short_env), "--model",
+             str(tiny_model), "--episodes", "1", "--backend", "ray", "--ray-address",
+             f"127.0.0.1:{port}", "--out", str(tmp_path / "x.mcap")],
+            capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        elapsed_s = time.monotonic() - start
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().splitlines() == [
+        f"scps record: error: the Ray cluster at '127.0.0.1:{port}' does not answer: a "
+        "connection opens but nothing comes back within 5 s"], result.stderr
+    assert elapsed_s < 100
+    assert not list(tmp_path.glob("x.mcap*"))
+
+
+def test_sigterm_of_a_ray_run_exits_143_with_one_line(tmp_path: Path, tiny_model: Path,
+                                                      short_env: Path) -> None:
+    """SIGTERM mid-run (a local Ray instance the driver started): exit 143, one line, no Ray
+    stack dump, the finished episodes in a readable .partial, nothing of Ray left running."""
+    from record.logs.logfile import partial_path
+    from record.logs.logread import read_log
+
+    out = tmp_path / "t.mcap"
+    driver = subprocess.Popen(
+        [sys.executable, "-m", "scps.cli", "record", "--env", str(short_env), "--model",
+         str(tiny_model), "--episodes", "400", "--sim", "highway-env", "--backend", "ray",
+         "--workers", "2", "--out", str(out), "--no-progress"],
+        cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while driver.poll() is None and time.monotonic() < deadline:
+            if partial_path(out).exists() and len(read_log(partial_path(out)).episodes) >= 2:
+                break
+            time.sleep(0.1)
+        driver.send_signal(signal.SIGTERM)
+        _, stderr = driver.communicate(timeout=120)
+    finally:
+        os.killpg(driver.pid, signal.SIGKILL)
+        driver.wait(30)
+        deadline = time.monotonic() + 30
+        while (left := _session_processes(driver.pid)) and time.monotonic() < deadline:
+            for pid in left:
+                os.kill(pid, signal.SIGKILL)
+            time.sleep(0.2)
+    assert driver.returncode == 143, stderr
+    assert stderr.strip().splitlines() == ["scps record: terminated"], stderr
+    assert not out.exists() and len(read_log(partial_path(out)).episodes) >= 2

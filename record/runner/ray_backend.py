@@ -29,9 +29,11 @@ import contextlib
 import hashlib
 import logging
 import os
+import signal
 import socket
 import stat
 import tempfile
+import threading
 from collections import deque
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -220,6 +222,7 @@ def _start(ray: Any, address: str | None, workers: int) -> bool:
                                "runtime_env": {"env_vars": numerics.worker_environment()}}
     if address:
         check_reachable(address)
+    handlers = _signal_handlers()
     try:
         if address:
             ray.init(address=address, **options)
@@ -229,7 +232,24 @@ def _start(ray: Any, address: str | None, workers: int) -> bool:
     except (ConnectionError, RuntimeError, ValueError) as err:
         where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
         raise ScpsError(f"cannot start or reach {where}: {str(err).splitlines()[0]}") from None
+    finally:
+        _restore(handlers)
     return True
+
+
+def _signal_handlers() -> dict[int, Any]:
+    """This process's SIGINT and SIGTERM handlers (in the main thread; empty elsewhere)."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _restore(handlers: dict[int, Any]) -> None:
+    """Put back the handlers ``ray.init`` replaced: its SIGTERM handler exits at once (and its
+    C++ one prints a stack dump), where ``scps`` turns SIGTERM into a clean stop, exit 143."""
+    for signum, handler in handlers.items():
+        if handler is not None:
+            signal.signal(signum, handler)
 
 
 def _check_versions(worker: dict[str, str], driver: dict[str, str]) -> None:
@@ -301,7 +321,8 @@ class RayExecutor:
                 while pending and len(in_flight) < IN_FLIGHT_PER_CPU * self.slots:
                     unit = pending.popleft()
                     in_flight[remote.remote(unit, files_ref, fast_sim)] = unit
-                ready, _ = ray.wait(list(in_flight), num_returns=1)
+                # a timeout, so that a signal is handled within a second
+                ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=1.0)
                 for generator in ready:
                     unit = in_flight[generator]
                     try:

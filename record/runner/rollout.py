@@ -266,7 +266,7 @@ def decide_frame(rows: Sequence[tuple[int, EpisodeSteps]], obs: np.ndarray,
         sim_rows = [rows[p][0] for p in positions]
         outputs = agent_outputs(first.policy.agent, obs[sim_rows])
         scene = scenes_from_columns(_concatenate([scenes[p] for p in positions]))
-        batch = first.supervisor.decide_batch(scene, **{first.policy.agent.output: outputs})
+        batch = first.policy.decide_outputs(scene, outputs)
         for index, position in enumerate(positions):
             row, steps = rows[position]
             actions[row] = decide_row(steps, batch, index, obs[row], scenes[position],

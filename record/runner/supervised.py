@@ -140,12 +140,19 @@ class SupervisedPolicy:
         per_state = chosen if isinstance(chosen, Sequence) else None
         if per_state is not None and len(per_state) != len(scenes):
             raise ValueError(f"decide_batch: {len(per_state)} generators for {len(scenes)} states")
-        batch = self.supervisor.decide_batch(
-            scenes, rng=None if per_state is not None else chosen,
-            **{self.agent.output: outputs})
         if per_state is None:
-            return batch
+            one: np.random.Generator | None = chosen  # type: ignore[assignment]
+            return self.decide_outputs(scenes, outputs, one)
+        batch = self.decide_outputs(scenes, outputs, None)
         return stack_decisions([row_decision(batch, i, g) for i, g in enumerate(per_state)])
+
+    def decide_outputs(self, scenes: SceneBatch, outputs: np.ndarray,
+                       rng: np.random.Generator | None = None) -> Decision:
+        """:meth:`scps.Supervisor.decide_batch` of the agent's (B, K) ``outputs`` (its Q-values
+        or probabilities) in the B states of ``scenes``."""
+        if self.agent.output == "probs":
+            return self.supervisor.decide_batch(scenes, probs=outputs, rng=rng)
+        return self.supervisor.decide_batch(scenes, q_values=outputs, rng=rng)
 
     def act_batch(self, obs: np.ndarray, envs: Sequence[Any]) -> tuple[np.ndarray, Decision]:
         """The supervised actions in B live environments (e.g. ``SyncVectorEnv.envs``), in
