@@ -6,6 +6,7 @@ end; the driver-kill test starts its own in a subprocess, which it kills and the
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -226,7 +227,8 @@ def test_sigterm_of_a_ray_run_exits_143_with_one_line(tmp_path: Path, tiny_model
         driver.send_signal(signal.SIGTERM)
         _, stderr = driver.communicate(timeout=120)
     finally:
-        os.killpg(driver.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):  # none left: the driver stopped them
+            os.killpg(driver.pid, signal.SIGKILL)
         driver.wait(30)
         deadline = time.monotonic() + 30
         while (left := _session_processes(driver.pid)) and time.monotonic() < deadline:
