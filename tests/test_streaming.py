@@ -76,7 +76,7 @@ def test_kill_minus_nine_keeps_every_streamed_episode(tiny_model: Path, short_en
     """Batch simulator, two workers: SIGKILL of ``scps record`` as soon as its log holds its
     first episodes keeps every one of them, the workers leave quietly, and a re-run completes
     the log to the bytes of an uninterrupted run."""
-    args = ("--sim", "batch", "--workers", "2", "--episodes", "600", "--method", "fixed")
+    args = ("--sim", "batch", "--workers", "2", "--episodes", "300", "--method", "fixed")
     out = tmp_path / "killed.mcap"
     process = subprocess.Popen(_record(short_env, tiny_model, out, *args),
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

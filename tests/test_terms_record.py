@@ -35,7 +35,7 @@ def near_front(scene, ctx, *, gap_m):
     return np.where(ctx.front.gap_m < gap_m, 1.0, 0.0)
 
 def fails_late(scene, ctx):
-    CALLS[0] += 1
+    CALLS[0] += len(scene)  # states seen: the batch simulator decides a frame's rows at once
     if CALLS[0] > 6:
         raise ZeroDivisionError("late failure")
     return np.zeros((len(scene), 5))
