@@ -4,6 +4,7 @@ the records of deciding them one state at a time (the slow reference), bit for b
 
 from __future__ import annotations
 
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -47,13 +48,16 @@ def _same(a: list[EpisodeRecord], b: list[EpisodeRecord]) -> None:
 @pytest.mark.parametrize("batch", [3, 8])
 def test_batched_frames_equal_row_by_row(tiny_model: Path, tiny_ppo: Path, short_env: Path,
                                          batch: int) -> None:
-    """Mixed supervisors, agents (Q-values, probabilities, a function) and --sample in the same
-    frames: every record equals the reference's."""
+    """Mixed supervisors, agents (Q-values, probabilities, a function), --sample and stateful
+    norms in the same frames: every record equals the reference's."""
     base = RunConfig(env=str(short_env), model=tiny_model, episodes=4)
     configs = [base, base.with_(method="fixed", sample=True), base.with_(model=tiny_ppo),
                base.with_(policy="tests.test_batched_decisions:_first_obs_sum", sample=True,
                           delta=0.5)]
-    agents: dict[RunConfig, Any] = {c: load_agent(c.model) for c in configs[:3]}
+    stateful = str(resources.files("scps.examples") / "stateful.toml")  # norms with memory
+    configs += [base.with_(profile=stateful), base.with_(profile=stateful, sample=True,
+                                                         method="fixed")]
+    agents: dict[RunConfig, Any] = {c: load_agent(c.model) for c in configs}
     agents[configs[3]] = FunctionAgent(_first_obs_sum)
     jobs = [(Task(c, k, Path(f"{n}-{k}.mcap")), e) for n, c in enumerate(configs)
             for k in range(2) for e in range(2)]

@@ -17,7 +17,7 @@ from record.logs.logfile import EpisodeRecord
 from record.logs.metadata import policy_period_s
 from record.logs.schema import ACTION_FIELDS, SCALAR_FIELDS
 from record.runner.config import RunConfig, Task, episode_seed
-from record.runner.supervised import SupervisedPolicy, agent_outputs, policy_dt_s, row_decision
+from record.runner.supervised import SupervisedPolicy, agent_outputs, policy_dt_s, row_decisions
 from record.sim.scenes import (
     batch_scene_columns,
     check_scene_env,
@@ -27,6 +27,7 @@ from record.sim.scenes import (
 )
 from scps.costs import custom_term_names
 from scps.errors import ScpsError
+from scps.history import stack_states
 from scps.profiles import Profile, load_profile
 from scps.supervisor import Decision, Supervisor
 
@@ -231,21 +232,41 @@ def simulate_episode(env: Any, agent: Any, supervisor: Supervisor, task: Task,
     return steps.record()
 
 
-def decide_row(steps: EpisodeSteps, batch: Decision, index: int, obs: np.ndarray,
+def decide_row(steps: EpisodeSteps, decision: Decision, obs: np.ndarray,
                scene: dict[str, np.ndarray], speed: float) -> int:
-    """One row's step of a batched frame: state ``index`` of the batched ``decision``, its
-    action drawn with the episode's own generator under ``--sample`` (:func:`row_decision`),
-    logged by the row's :class:`EpisodeSteps`; returns the action to execute."""
-    return steps.take(row_decision(batch, index, steps.rng), obs, scene, speed)
+    """One row's step of a batched frame: its decision (:func:`decide_group`) logged by the
+    row's :class:`EpisodeSteps` (which takes the decision's ``next_state`` as the episode's
+    state once the action is executed); returns the action to execute."""
+    return steps.take(decision, obs, scene, speed)
+
+
+def decide_group(group: Sequence[EpisodeSteps], obs: np.ndarray,
+                 scenes: Sequence[dict[str, np.ndarray]]) -> list[Decision]:
+    """The decisions of rows with one agent and one supervisor, in one agent call and one
+    :meth:`scps.Supervisor.decide_batch` call, each as its episode's :meth:`EpisodeSteps.decide`
+    takes it alone: its own generator under ``--sample``, its own state with stateful terms.
+
+    Args:
+        group: the rows' episodes.
+        obs: (n, ...) their observations.
+        scenes: their ragged scene columns.
+    """
+    first = group[0]
+    scene = scenes_from_columns(_concatenate(scenes))
+    state = stack_states([steps.state for steps in group]) if first.state is not None else None
+    outputs = agent_outputs(first.policy.agent, obs)
+    batch = first.policy.decide_outputs(scene, outputs, state=state)
+    return row_decisions(batch, [steps.rng for steps in group], first.supervisor, scene, state)
 
 
 def decide_frame(rows: Sequence[tuple[int, EpisodeSteps]], obs: np.ndarray,
                  scenes: Sequence[dict[str, np.ndarray]], speeds: np.ndarray) -> dict[int, int]:
-    """The actions of a frame's active rows, decided in one agent call and one
-    :meth:`scps.Supervisor.decide_batch` call per (agent, supervisor) among them.
+    """The actions of a frame's active rows, decided per (agent, supervisor) among them in one
+    batch (:func:`decide_group`).
 
     Bit-identical to :meth:`EpisodeSteps.decide` row by row (:func:`decide_frame_rowwise`, the
-    slow reference): every state's decision depends on that state alone.
+    slow reference): every state's decision depends on that state (and its episode's state)
+    alone.
 
     Args:
         rows: (simulator row, its episode) of every active row.
@@ -262,14 +283,11 @@ def decide_frame(rows: Sequence[tuple[int, EpisodeSteps]], obs: np.ndarray,
         groups.setdefault(key, []).append(position)
     actions: dict[int, int] = {}
     for positions in groups.values():
-        first = rows[positions[0]][1]
-        sim_rows = [rows[p][0] for p in positions]
-        outputs = agent_outputs(first.policy.agent, obs[sim_rows])
-        scene = scenes_from_columns(_concatenate([scenes[p] for p in positions]))
-        batch = first.policy.decide_outputs(scene, outputs)
-        for index, position in enumerate(positions):
+        decisions = decide_group([rows[p][1] for p in positions], obs[[rows[p][0] for p in positions]],
+                                 [scenes[p] for p in positions])
+        for position, decision in zip(positions, decisions, strict=True):
             row, steps = rows[position]
-            actions[row] = decide_row(steps, batch, index, obs[row], scenes[position],
+            actions[row] = decide_row(steps, decision, obs[row], scenes[position],
                                       float(speeds[row]))
     return actions
 

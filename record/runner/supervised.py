@@ -21,7 +21,7 @@ import numpy as np
 from record.agents.policy import FunctionAgent, QPolicy, load_agent
 from record.logs.metadata import policy_period_s
 from record.sim.scenes import scene_from_env
-from scps.history import EpisodeState
+from scps.history import EpisodeState, stack_states
 from scps.scene import SceneBatch
 from scps.supervisor import NUM_ACTIONS, Decision, Supervisor
 
@@ -119,8 +119,8 @@ class SupervisedPolicy:
         return decision
 
     def decide_batch(self, obs: np.ndarray, scenes: SceneBatch,
-                     rng: np.random.Generator | Sequence[np.random.Generator | None] | None = None
-                     ) -> Decision:
+                     rng: np.random.Generator | Sequence[np.random.Generator | None] | None = None,
+                     *, state: EpisodeState | None = None) -> Decision:
         """The supervised decisions for B observations in the B states of ``scenes``, in one
         agent call and one :meth:`scps.Supervisor.decide_batch` call; ``decision[i]`` equals
         :meth:`decide` of state i bit for bit.
@@ -131,28 +131,29 @@ class SupervisedPolicy:
             rng: None (the policy's own generator, or arg-maxes), one generator drawing the B
                 actions in order, or one generator (or None: arg-max) per state, as
                 :meth:`decide` with that state's generator would draw.
+            state: the B episodes' states (``scps.history.stack_states``), for a profile with
+                stateful terms; ``decision.next_state`` holds the B states after the actions.
         """
         obs = np.asarray(obs)
         if len(obs) != len(scenes):
             raise ValueError(f"decide_batch: {len(obs)} observations for {len(scenes)} states")
         outputs = agent_outputs(self.agent, obs)
         chosen = self.rng if rng is None else rng
-        per_state = chosen if isinstance(chosen, Sequence) else None
-        if per_state is not None and len(per_state) != len(scenes):
-            raise ValueError(f"decide_batch: {len(per_state)} generators for {len(scenes)} states")
-        if per_state is None:
-            one: np.random.Generator | None = chosen  # type: ignore[assignment]
-            return self.decide_outputs(scenes, outputs, one)
-        batch = self.decide_outputs(scenes, outputs, None)
-        return stack_decisions([row_decision(batch, i, g) for i, g in enumerate(per_state)])
+        if not isinstance(chosen, Sequence):
+            return self.decide_outputs(scenes, outputs, chosen, state=state)
+        if len(chosen) != len(scenes):
+            raise ValueError(f"decide_batch: {len(chosen)} generators for {len(scenes)} states")
+        batch = self.decide_outputs(scenes, outputs, None, state=state)
+        return stack_decisions(row_decisions(batch, chosen, self.supervisor, scenes, state))
 
     def decide_outputs(self, scenes: SceneBatch, outputs: np.ndarray,
-                       rng: np.random.Generator | None = None) -> Decision:
+                       rng: np.random.Generator | None = None, *,
+                       state: EpisodeState | None = None) -> Decision:
         """:meth:`scps.Supervisor.decide_batch` of the agent's (B, K) ``outputs`` (its Q-values
-        or probabilities) in the B states of ``scenes``."""
+        or probabilities) in the B states of ``scenes`` (``state``: their episode states)."""
         if self.agent.output == "probs":
-            return self.supervisor.decide_batch(scenes, probs=outputs, rng=rng)
-        return self.supervisor.decide_batch(scenes, q_values=outputs, rng=rng)
+            return self.supervisor.decide_batch(scenes, probs=outputs, rng=rng, state=state)
+        return self.supervisor.decide_batch(scenes, q_values=outputs, rng=rng, state=state)
 
     def act_batch(self, obs: np.ndarray, envs: Sequence[Any]) -> tuple[np.ndarray, Decision]:
         """The supervised actions in B live environments (e.g. ``SyncVectorEnv.envs``), in
@@ -203,15 +204,22 @@ def _find_recorder(env: Any) -> Any:
     return None
 
 
-def row_decision(batch: Decision, index: int, rng: np.random.Generator | None) -> Decision:
-    """State ``index`` of a batch decided with arg-maxes, as :meth:`scps.Supervisor.decide`
-    with generator ``rng`` decides it alone: the same fields, the action drawn with ``rng`` from
-    the state's final distribution when ``rng`` is given (the supervisor's own draw)."""
-    decision = batch[index]
-    if rng is None:
-        return decision
-    action = int(rng.choice(NUM_ACTIONS, p=decision.probs))
-    return dataclasses.replace(decision, action=action)
+def row_decisions(batch: Decision, rngs: Sequence[np.random.Generator | None],
+                  supervisor: Supervisor, scenes: SceneBatch,
+                  state: EpisodeState | None) -> list[Decision]:
+    """Each state of a batch decided with arg-maxes, as :meth:`scps.Supervisor.decide` with
+    that state's generator decides it alone: the same fields, the action drawn with ``rngs[i]``
+    from the state's final distribution when given (the supervisor's own draw), and with
+    stateful terms the next state advanced with the drawn actions (one batched
+    :meth:`scps.Supervisor.advance` from ``state``, the rows' stacked states, in ``scenes``)."""
+    decisions = [batch[i] for i in range(len(batch))]
+    drawn = [d if g is None else dataclasses.replace(d, action=int(g.choice(NUM_ACTIONS, p=d.probs)))
+             for d, g in zip(decisions, rngs, strict=True)]
+    if state is not None and any(g is not None for g in rngs):
+        following = supervisor.advance(state, scenes, np.array([d.action for d in drawn]))
+        drawn = [dataclasses.replace(d, next_state=following.take(i))
+                 for i, d in enumerate(drawn)]
+    return drawn
 
 
 def stack_decisions(decisions: Sequence[Decision]) -> Decision:
@@ -220,7 +228,9 @@ def stack_decisions(decisions: Sequence[Decision]) -> Decision:
     fields: dict[str, Any] = {}
     for item in dataclasses.fields(first):
         values = [getattr(d, item.name) for d in decisions]
-        if isinstance(values[0], dict):
+        if item.name in ("state", "next_state"):
+            fields[item.name] = None if values[0] is None else stack_states(values)
+        elif isinstance(values[0], dict):
             fields[item.name] = {k: np.stack([v[k] for v in values]) for k in values[0]}
         else:
             fields[item.name] = np.stack([np.asarray(v) for v in values])
