@@ -253,7 +253,8 @@ def decide_group(group: Sequence[EpisodeSteps], obs: np.ndarray,
     """
     first = group[0]
     scene = scenes_from_columns(_concatenate(scenes))
-    state = stack_states([steps.state for steps in group]) if first.state is not None else None
+    states = [steps.state for steps in group if steps.state is not None]
+    state = stack_states(states) if states else None
     outputs = agent_outputs(first.policy.agent, obs)
     batch = first.policy.decide_outputs(scene, outputs, state=state)
     return row_decisions(batch, [steps.rng for steps in group], first.supervisor, scene, state)
