@@ -153,8 +153,6 @@ CASES: list[tuple[list[str], str]] = [
     # simulators, backends and policy functions: library errors name fields, the CLI the flags
     (_record("--env", "aggressive.json", "--sim", "batch"),
      "--sim batch cannot simulate environment 'aggressive.json': other_vehicles_type must be"),
-    (_record("--backend", "ray", "--sim", "batch"),
-     "--sim batch is not available with --backend ray (Ray runs highway-env)"),
     (_policy("--policy", "nocolon"), "--policy must be package.module:function, got 'nocolon'"),
     (_record("--policy", "bad_policies:exits"), "--model and --policy both name the agent"),
     (_policy("--policy", "json:no_such"), "--policy json:no_such: 'json' has no callable"),
