@@ -129,23 +129,24 @@ def test_a_killed_pool_worker_is_one_line_and_keeps_the_episodes(tiny_model: Pat
     assert not out.exists() and len(read_log(partial_path(out)).episodes) >= seen
 
 
-def exit_on_ninth_call(obs: object) -> list[float]:
-    """A policy that kills its process on its ninth call (``os._exit``)."""
-    exit_on_ninth_call.calls += 1  # type: ignore[attr-defined]
-    if exit_on_ninth_call.calls == 9:  # type: ignore[attr-defined]
+def exit_on_second_call(obs: object) -> list[float]:
+    """A policy that kills its process on its second call (``os._exit``): the driver calls it
+    once (its check), each worker dies at its second step, whichever episodes it gets."""
+    exit_on_second_call.calls += 1  # type: ignore[attr-defined]
+    if exit_on_second_call.calls == 2:  # type: ignore[attr-defined]
         os._exit(3)
     return [0.0, 1.0, 0.0, 0.0, 0.0]
 
 
-exit_on_ninth_call.calls = 0  # type: ignore[attr-defined]
+exit_on_second_call.calls = 0  # type: ignore[attr-defined]
 
 
 def test_a_policy_calling_os_exit_in_a_worker_fails_the_run(short_env: Path,
                                                            tmp_path: Path) -> None:
-    config = RunConfig(env=str(short_env), episodes=6, policy=f"{__name__}:exit_on_ninth_call")
+    config = RunConfig(env=str(short_env), episodes=6, policy=f"{__name__}:exit_on_second_call")
     task = Task(config, 0, tmp_path / "exit.mcap")
     with pytest.raises(WorkerLostError, match=r"worker process \d of 2 \(pid \d+\) exited with "
                        r"code 3 while simulating episode \d of "):
         run_tasks([task], workers=2, progress=False, sim="highway-env")
-    assert not task.path.exists() and partial_path(task.path).exists()
-    assert _episodes(partial_path(task.path)) <= 4
+    assert not task.path.exists()  # no episode finished: no log was started either
+    assert _episodes(partial_path(task.path)) == 0
