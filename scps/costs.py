@@ -40,32 +40,43 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING, Any, Literal
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from scps.actions import (
+    ACTION_NAMES,
+    FASTER,
+    IDLE,
+    LANE_CHANGE_ACTIONS,
+    LANE_LEFT,
+    LANE_RIGHT,
+    NUM_ACTIONS,
+    SLOWER,
+)
 from scps.scene import BoolArray, FloatArray, IntArray, SceneBatch
 from scps.terms import (
     BUILTIN_TERMS,
+    ActionContext,
     BuiltinTerm,
     CostTerm,
     CustomTerm,
+    EgoSpeed,
+    SideMetrics,
     TermKind,
+    TermProfile,
+    TermStates,
     builtin_names,
     load_custom,
     register_builtin,
 )
 
-if TYPE_CHECKING:
-    from scps.history import EpisodeState
-    from scps.profiles import Profile
+#: re-exported: the action names and indices (:mod:`scps.actions`), the context every term reads
+__all__ = ["ACTION_NAMES", "FASTER", "IDLE", "LANE_CHANGE_ACTIONS", "LANE_LEFT", "LANE_RIGHT",
+           "NUM_ACTIONS", "SLOWER", "ActionContext", "EgoSpeed", "SideMetrics"]
 
-LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
-ACTION_NAMES: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
-NUM_ACTIONS = len(ACTION_NAMES)
-LANE_CHANGE_ACTIONS: tuple[int, ...] = (LANE_LEFT, LANE_RIGHT)
 
 #: (5,) change of the target-speed index per action
 SPEED_INDEX_STEP: IntArray = np.array([0, 0, 0, 1, -1], dtype=np.int64)
@@ -75,9 +86,6 @@ LANE_STEP: IntArray = np.array([-1, 0, 1, 0, 0], dtype=np.int64)
 LANE_MARGIN_M = 1.0
 #: a lane is reachable when the ego is within this many lane widths of its centre (highway-env)
 REACHABLE_LANE_WIDTHS = 2.0
-
-EgoSpeed = Literal["next", "conservative"]
-
 
 # ---------------------------------------------------------------------------- ego and prediction
 @dataclass(frozen=True)
@@ -313,74 +321,6 @@ def rear_gap_m(rear_distance_m: FloatArray, length_m: FloatArray,
     return rear_distance_m - length_m
 
 
-@dataclass(frozen=True)
-class SideMetrics:
-    """Gap and TTCs between the ego and one neighbour of each action's evaluation lane.
-
-    Attributes:
-        distance_m: (N, 5) x-distance to the neighbour [m], inf if none.
-        gap_m: (N, 5) gap of the distance rules [m] (for the rear, as ``authors_rear_gap``
-            says), inf if none.
-        ttc_next_s: (N, 5) TTC [s] with the ego at its predicted next speed (true gap).
-        ttc_conservative_s: (N, 5) TTC [s] with the ego at max(current, predicted next) speed.
-    """
-
-    distance_m: FloatArray
-    gap_m: FloatArray
-    ttc_next_s: FloatArray
-    ttc_conservative_s: FloatArray
-
-    def ttc_s(self, ego_speed: EgoSpeed) -> FloatArray:
-        """The TTC for ``ego_speed`` ("next" or "conservative")."""
-        return self.ttc_next_s if ego_speed == "next" else self.ttc_conservative_s
-
-
-@dataclass(frozen=True)
-class ActionContext:
-    """Everything the costs read, per scene and action: the ``context`` of every term function.
-
-    ``front`` / ``rear`` are measured in the lane each action is judged in: the ego's current
-    lane for the actions that keep it, the target lane for the lane-changing ones. Read it, never
-    modify it (terms share it).
-
-    Attributes:
-        profile: the behaviour profile (its options shaped the context; terms get their
-            thresholds as keyword ``params``).
-        next_speed_mps: (N, 5) predicted next speed [m/s].
-        next_lane: (N, 5) predicted next lane id.
-        changes_lane: (N, 5) bool, next lane != the ego's target lane.
-        eval_lane: (N, 5) lane the action is judged in (next lane if it changes lane, else the
-            ego's current lane).
-        front: metrics to the front neighbour of ``eval_lane``.
-        rear: metrics to the rear neighbour of ``eval_lane``.
-        vehicle_length_m: (N, 1) vehicle length L [m].
-        lanes_count: (N, 1) number of lanes.
-        ttc_front_s: (N,) TTC to the front neighbour in the ego's current lane, ego at its
-            current speed (:func:`front_ttc_s`).
-    """
-
-    profile: Profile
-    next_speed_mps: FloatArray
-    next_lane: IntArray
-    changes_lane: BoolArray
-    eval_lane: IntArray
-    front: SideMetrics
-    rear: SideMetrics
-    vehicle_length_m: FloatArray
-    lanes_count: IntArray
-    ttc_front_s: FloatArray
-
-    def take(self, rows: IntArray) -> ActionContext:
-        """The context of the scenes ``rows`` (an index array), as if computed on them alone
-        (every field is per scene: selecting rows commutes with computing it)."""
-        def pick(value: Any) -> Any:
-            if isinstance(value, SideMetrics):
-                return SideMetrics(*(pick(getattr(value, f.name)) for f in fields(value)))
-            return value[rows] if isinstance(value, np.ndarray) else value
-
-        return ActionContext(**{f.name: pick(getattr(self, f.name)) for f in fields(self)})
-
-
 def _side_metrics(distance_m: FloatArray, gap: FloatArray, other_vx_mps: FloatArray,
                   ego_vx_mps: Mapping[str, FloatArray], length_m: FloatArray,
                   ego_leads: bool) -> SideMetrics:
@@ -398,7 +338,7 @@ def _side_metrics(distance_m: FloatArray, gap: FloatArray, other_vx_mps: FloatAr
     return SideMetrics(distance_m, gap, ttc(ego_vx_mps["next"]), ttc(ego_vx_mps["conservative"]))
 
 
-def action_context(scenes: SceneBatch, profile: Profile) -> ActionContext:
+def action_context(scenes: SceneBatch, profile: TermProfile) -> ActionContext:
     """Predict every action's next speed and lane and measure its evaluation lane.
 
     Args:
@@ -583,7 +523,7 @@ ENVELOPE_CONSTRAINT_NAMES: tuple[str, ...] = tuple(
 
 
 # ---------------------------------------------------------------------------- evaluation
-def _builtin_term(term: BuiltinTerm, profile: Profile) -> CostTerm:
+def _builtin_term(term: BuiltinTerm, profile: TermProfile) -> CostTerm:
     """A built-in term with its weight and parameters taken from ``profile``."""
     weights = profile.norm_weights if term.kind == "norm" else profile.constraint_weights
     params = {name: getattr(profile, name) for name in term.params}
@@ -591,7 +531,7 @@ def _builtin_term(term: BuiltinTerm, profile: Profile) -> CostTerm:
                     builtin=True)
 
 
-def _term_entries(profile: Profile) -> list[tuple[TermKind, BuiltinTerm | CustomTerm]]:
+def _term_entries(profile: TermProfile) -> list[tuple[TermKind, BuiltinTerm | CustomTerm]]:
     """(kind, term) of every active term: constraints then norms, built-ins first in each.
 
     Built-ins come in CONSTRAINT_NAMES / NORM_NAMES order (an option-gated one only when its
@@ -609,7 +549,7 @@ def _term_entries(profile: Profile) -> list[tuple[TermKind, BuiltinTerm | Custom
     return out
 
 
-def profile_terms(profile: Profile) -> tuple[CostTerm, ...]:
+def profile_terms(profile: TermProfile) -> tuple[CostTerm, ...]:
     """Every active term of ``profile``, ready to call, in summation order.
 
     Constraints then norms; in each, the built-ins in CONSTRAINT_NAMES / NORM_NAMES order (an
@@ -624,7 +564,7 @@ def profile_terms(profile: Profile) -> tuple[CostTerm, ...]:
                  else load_custom(term, kind) for kind, term in _term_entries(profile))
 
 
-def describe_terms(profile: Profile) -> list[dict[str, Any]]:
+def describe_terms(profile: TermProfile) -> list[dict[str, Any]]:
     """Every active term as a JSON-ready dict, in summation order; imports nothing.
 
     Keys: ``name``, ``kind`` ("norm" / "constraint"), ``function`` (``module:function``),
@@ -643,7 +583,7 @@ def describe_terms(profile: Profile) -> list[dict[str, Any]]:
     return out
 
 
-def custom_term_names(profile: Profile) -> tuple[str, ...]:
+def custom_term_names(profile: TermProfile) -> tuple[str, ...]:
     """Names of the profile's custom constraints then custom norms."""
     return tuple(t.name for t in (*profile.custom_constraints, *profile.custom_norms))
 
@@ -678,13 +618,13 @@ class CostBreakdown:
     context: ActionContext | None = None
 
 
-def active_constraint_names(profile: Profile) -> tuple[str, ...]:
+def active_constraint_names(profile: TermProfile) -> tuple[str, ...]:
     """The active constraints' names: the built-ins the profile enables, then its custom ones."""
     return tuple(term.name for term in profile_terms(profile) if term.kind == "constraint")
 
 
-def evaluate_terms(scenes: SceneBatch, profile: Profile, terms: tuple[CostTerm, ...],
-                   state: EpisodeState | None = None) -> CostBreakdown:
+def evaluate_terms(scenes: SceneBatch, profile: TermProfile, terms: tuple[CostTerm, ...],
+                   state: TermStates | None = None) -> CostBreakdown:
     """Evaluate ``terms`` (from :func:`profile_terms`) for every scene and action.
 
     Args:
@@ -734,7 +674,7 @@ def sum_terms(ctx: ActionContext, terms: tuple[CostTerm, ...],
     )
 
 
-def evaluate(scenes: SceneBatch, profile: Profile) -> CostBreakdown:
+def evaluate(scenes: SceneBatch, profile: TermProfile) -> CostBreakdown:
     """Evaluate the profile's constraints and norms for every scene and action.
 
     Args:

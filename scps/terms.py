@@ -2,8 +2,8 @@
 
 A *term* is a vectorised function called as ``function(scene, context, **params)`` that returns
 an (N, 5) array of violations >= 0, one row per scene of the :class:`~scps.scene.SceneBatch`
-``scene`` and one column per meta-action (``scps.costs.ACTION_NAMES`` order). ``context`` is the
-:class:`scps.costs.ActionContext` of the batch: what the core already predicts per action (next
+``scene`` and one column per meta-action (``scps.actions.ACTION_NAMES`` order). ``context`` is the
+:class:`ActionContext` of the batch: what the core already predicts per action (next
 speed and lane, whether the action changes lane, and the gaps and TTCs to the front and rear
 neighbour of the lane the action is judged in). ``params`` are the term's keyword arguments.
 
@@ -46,18 +46,16 @@ import json
 import re
 import sys
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
+from scps.actions import NUM_ACTIONS
 from scps.errors import ScpsError
-from scps.scene import FloatArray, SceneBatch
-
-if TYPE_CHECKING:
-    from scps.costs import ActionContext
+from scps.scene import BoolArray, FloatArray, IntArray, SceneBatch
 
 TermKind = Literal["norm", "constraint"]
 TERM_KINDS: tuple[TermKind, ...] = ("norm", "constraint")
@@ -109,6 +107,119 @@ def as_stateful(value: Any) -> StatefulTerm | None:
 
 class CostTermError(ScpsError):
     """A cost term that cannot be imported or returned a bad value; names term and profile."""
+
+
+# ---------------------------------------------------------------------------- context
+EgoSpeed = Literal["next", "conservative"]
+
+
+class TermProfile(Protocol):
+    """What the costs read of a behaviour profile (:class:`scps.profiles.Profile` is one).
+
+    The built-in terms' parameters are further attributes, read by name
+    (:attr:`BuiltinTerm.params`, :attr:`BuiltinTerm.option`).
+    """
+
+    @property
+    def authors_rear_gap(self) -> bool:
+        """The rear distance rules use the authors' gap (:func:`scps.costs.rear_gap_m`)."""
+
+    @property
+    def norm_weights(self) -> Mapping[str, float]:
+        """Built-in norm name -> weight."""
+
+    @property
+    def constraint_weights(self) -> Mapping[str, float]:
+        """Built-in constraint name -> weight."""
+
+    @property
+    def custom_constraints(self) -> tuple[CustomTerm, ...]:
+        """The profile's own constraints, in file order."""
+
+    @property
+    def custom_norms(self) -> tuple[CustomTerm, ...]:
+        """The profile's own norms, in file order."""
+
+
+class TermStates(Protocol):
+    """What the costs read of an episode state (:class:`scps.history.EpisodeState` is one)."""
+
+    @property
+    def dt_s(self) -> float:
+        """The policy period [s]."""
+
+    @property
+    def terms(self) -> Mapping[str, State]:
+        """Stateful term name -> its state."""
+
+
+@dataclass(frozen=True)
+class SideMetrics:
+    """Gap and TTCs between the ego and one neighbour of each action's evaluation lane.
+
+    Attributes:
+        distance_m: (N, 5) x-distance to the neighbour [m], inf if none.
+        gap_m: (N, 5) gap of the distance rules [m] (for the rear, as ``authors_rear_gap``
+            says), inf if none.
+        ttc_next_s: (N, 5) TTC [s] with the ego at its predicted next speed (true gap).
+        ttc_conservative_s: (N, 5) TTC [s] with the ego at max(current, predicted next) speed.
+    """
+
+    distance_m: FloatArray
+    gap_m: FloatArray
+    ttc_next_s: FloatArray
+    ttc_conservative_s: FloatArray
+
+    def ttc_s(self, ego_speed: EgoSpeed) -> FloatArray:
+        """The TTC for ``ego_speed`` ("next" or "conservative")."""
+        return self.ttc_next_s if ego_speed == "next" else self.ttc_conservative_s
+
+
+@dataclass(frozen=True)
+class ActionContext:
+    """Everything the costs read, per scene and action: the ``context`` of every term function.
+
+    ``front`` / ``rear`` are measured in the lane each action is judged in: the ego's current
+    lane for the actions that keep it, the target lane for the lane-changing ones. Read it, never
+    modify it (terms share it).
+
+    Attributes:
+        profile: the behaviour profile (its options shaped the context; terms get their
+            thresholds as keyword ``params``).
+        next_speed_mps: (N, 5) predicted next speed [m/s].
+        next_lane: (N, 5) predicted next lane id.
+        changes_lane: (N, 5) bool, next lane != the ego's target lane.
+        eval_lane: (N, 5) lane the action is judged in (next lane if it changes lane, else the
+            ego's current lane).
+        front: metrics to the front neighbour of ``eval_lane``.
+        rear: metrics to the rear neighbour of ``eval_lane``.
+        vehicle_length_m: (N, 1) vehicle length L [m].
+        lanes_count: (N, 1) number of lanes.
+        ttc_front_s: (N,) TTC to the front neighbour in the ego's current lane, ego at its
+            current speed (:func:`front_ttc_s`).
+    """
+
+    profile: TermProfile
+    next_speed_mps: FloatArray
+    next_lane: IntArray
+    changes_lane: BoolArray
+    eval_lane: IntArray
+    front: SideMetrics
+    rear: SideMetrics
+    vehicle_length_m: FloatArray
+    lanes_count: IntArray
+    ttc_front_s: FloatArray
+
+    def take(self, rows: IntArray) -> ActionContext:
+        """The context of the scenes ``rows`` (an index array), as if computed on them alone
+        (every field is per scene: selecting rows commutes with computing it)."""
+        def pick(value: Any) -> Any:
+            if isinstance(value, SideMetrics):
+                return SideMetrics(*(pick(getattr(value, f.name)) for f in fields(value)))
+            return value[rows] if isinstance(value, np.ndarray) else value
+
+        return ActionContext(**{f.name: pick(getattr(self, f.name)) for f in fields(self)})
+
 
 
 # ---------------------------------------------------------------------------- terms
@@ -198,8 +309,6 @@ def checked_output(term: CostTerm, value: Any, n_scenes: int) -> FloatArray:
     Returns:
         (N, 5) float64 (``value`` itself when it already is one).
     """
-    from scps.costs import NUM_ACTIONS
-
     expected = (n_scenes, NUM_ACTIONS)
     if not isinstance(value, np.ndarray):
         raise CostTermError(f"{term.label()}: returned {type(value).__name__}, expected a numpy "
