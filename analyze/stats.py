@@ -21,6 +21,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy import stats as sps
 
+from scps.errors import FieldError
+
 CONFIDENCE = 0.95
 N_RESAMPLES = 2000
 SEED = 0
@@ -226,7 +228,7 @@ def relative_change_ci(treatment: npt.ArrayLike, baseline: npt.ArrayLike,
     elif rule == RATIO_RULE:
         low, high = t_interval(relative_changes(t, b), confidence)
     else:
-        raise ValueError(f"rule must be one of {', '.join(RELATIVE_RULES)}, got {rule!r}")
+        raise FieldError("rule", f"must be one of {', '.join(RELATIVE_RULES)}, got {rule!r}")
     if b.size and (t >= 0).all() and (b >= 0).all() and b.mean() > 0 and not math.isnan(low):
         low = max(low, -100.0)
     return low, high

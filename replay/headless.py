@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from replay.sinks import LOOPBACK, answers, viewer_binary
+from scps.errors import FieldError
 
 #: where Vulkan drivers register themselves (Linux)
 VULKAN_ICD_DIRS = ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d")
@@ -199,11 +200,11 @@ def set_theme(viewer: Any, port: int, theme: str) -> None:
     to the recording it showed.
 
     Raises:
-        ValueError: an unknown theme.
+        FieldError: an unknown theme.
         RuntimeError: the viewer's UI automation failed.
     """
     if theme not in THEMES:
-        raise ValueError(f"theme must be one of {', '.join(THEMES)}, got {theme!r}")
+        raise FieldError("theme", f"must be one of {', '.join(THEMES)}, got {theme!r}")
     location = viewer.get_location()
     with UiDriver(port) as ui:
         viewer.run_command("ui.open_settings")

@@ -19,7 +19,12 @@ import threading
 from collections.abc import Sequence
 
 from scps import __version__, numerics, signals
-from scps.errors import FieldError
+from scps.errors import FieldError, ScpsError
+
+#: exit code of bad input (a :class:`~scps.errors.ScpsError`) or an operating-system error
+EXIT_USAGE = 2
+#: exit code of any other exception: a bug in scps (EX_SOFTWARE of sysexits.h)
+EXIT_BUG = 70
 
 #: subcommand name -> module implementing it
 SUBCOMMANDS: dict[str, str] = {
@@ -71,8 +76,22 @@ def _portable_off(argv: Sequence[str]) -> bool:
     return False
 
 
+def bug_message(command: str, err: BaseException) -> str:
+    """The one line printed for an exception that is not bad input: a bug of scps."""
+    text = " ".join(str(err).split())
+    return (f"scps {command}: internal error (a bug in scps, please report it): "
+            f"{type(err).__name__}{': ' + text if text else ''}; "
+            "run again with SCPS_DEBUG=1 for the traceback")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``scps`` command; returns the process exit code.
+
+    Bad input (a :class:`~scps.errors.ScpsError`, which every library error derives from) and
+    operating-system errors (a full disk, a folder that cannot be written) print one line and
+    exit 2 (:data:`EXIT_USAGE`). Any other exception is a bug in scps: one line saying so, with
+    the hint to rerun with ``SCPS_DEBUG=1`` (which raises every error with its traceback), and
+    exit 70 (:data:`EXIT_BUG`).
 
     SIGINT and SIGTERM stop a command the same way: temporary outputs are removed, a log being
     recorded is closed as a readable ``.partial``, one line is printed and the exit code is 130
@@ -100,12 +119,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"scps {args.command}: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError) as err:
+    except (ScpsError, OSError) as err:
         if os.environ.get("SCPS_DEBUG"):
             raise
         message = err.renamed(args._flags) if isinstance(err, FieldError) else str(err)
         print(f"scps {args.command}: error: {message}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except Exception as err:  # noqa: BLE001 - anything else is a defect of scps: say so
+        if os.environ.get("SCPS_DEBUG"):
+            raise
+        print(bug_message(args.command, err), file=sys.stderr)
+        return EXIT_BUG
     finally:
         for signum, old in previous.items():
             signal.signal(signum, old)

@@ -429,7 +429,7 @@ def _frozen_param(value: Any, where: str) -> ParamValue:
         return value
     if isinstance(value, list | tuple):
         return tuple(_frozen_param(item, where) for item in value)
-    raise ValueError(f"{where}: parameters must be strings, numbers, booleans or arrays of them "
+    raise ScpsError(f"{where}: parameters must be strings, numbers, booleans or arrays of them "
                      f"(got {type(value).__name__})")
 
 
@@ -464,16 +464,16 @@ class CustomTerm:
     def __post_init__(self) -> None:
         where = f"{self.source}: custom term {self.name!r}"
         if not isinstance(self.name, str) or not NAME_PATTERN.match(self.name):
-            raise ValueError(f"{where}: a name must be a Python identifier")
+            raise ScpsError(f"{where}: a name must be a Python identifier")
         if not isinstance(self.function, str) or not FUNCTION_PATTERN.match(self.function):
-            raise ValueError(f"{where}: 'function' must be 'module:function' "
+            raise ScpsError(f"{where}: 'function' must be 'module:function' "
                              f"(got {self.function!r})")
         if not isinstance(self.params, Mapping):
-            raise ValueError(f"{where}: 'params' must be a table (got {self.params!r})")
+            raise ScpsError(f"{where}: 'params' must be a table (got {self.params!r})")
         params = {}
         for key, value in self.params.items():
             if not isinstance(key, str) or not key.isidentifier():
-                raise ValueError(f"{where}: parameter name {key!r} is not a Python identifier")
+                raise ScpsError(f"{where}: parameter name {key!r} is not a Python identifier")
             params[key] = _frozen_param(value, f"{where}: params.{key}")
         object.__setattr__(self, "params", MappingProxyType(params))
 

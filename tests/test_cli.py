@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from scps.cli import SUBCOMMANDS
+from scps.errors import FieldError, ScpsError
 from scps.profiles import PROFILES_DIR
 
 
@@ -86,3 +87,56 @@ def test_field_errors_are_reported_under_their_flags() -> None:
     assert error.renamed(parsers["replay"].get_default("_flags")) \
         == "base_seed: --sweep and --method disagree"
     assert parsers["train"].get_default("_flags")["n_envs"] == "--n-envs"
+
+
+def _failing(error: BaseException) -> object:
+    def run(args: argparse.Namespace) -> int:
+        raise error
+    return run
+
+
+@pytest.mark.parametrize("error", [ValueError("an internal check\nfailed"), TypeError("bad call"),
+                                   KeyError("x"), ZeroDivisionError()])
+def test_an_error_that_is_not_bad_input_is_reported_as_a_bug(
+        error: BaseException, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """Only ScpsError (bad input) and OSError exit 2; anything else is a bug of scps: one line
+    saying so and how to see the traceback, exit 70 (a plain ValueError too)."""
+    import record.cli.verify
+    from scps import cli
+
+    monkeypatch.setattr(record.cli.verify, "run", _failing(error))
+    assert cli.main(["verify", "x.mcap"]) == cli.EXIT_BUG == 70
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("scps verify: internal error (a bug in scps, please report it): "
+                               f"{type(error).__name__}")
+    assert lines[0].endswith("run again with SCPS_DEBUG=1 for the traceback")
+    monkeypatch.setenv("SCPS_DEBUG", "1")
+    with pytest.raises(type(error)):
+        cli.main(["verify", "x.mcap"])
+
+
+@pytest.mark.parametrize("error", [ScpsError("no such log"), FieldError("episodes", "must be >= 1"),
+                                   PermissionError("cannot write out/")])
+def test_bad_input_and_os_errors_exit_2(error: BaseException, monkeypatch: pytest.MonkeyPatch,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    import record.cli.verify
+    from scps import cli
+
+    monkeypatch.setattr(record.cli.verify, "run", _failing(error))
+    assert cli.main(["verify", "x.mcap"]) == cli.EXIT_USAGE == 2
+    assert capsys.readouterr().err == f"scps verify: error: {error}\n"
+
+
+def test_a_bug_exits_70_from_the_command() -> None:
+    """The exit code as a shell sees it, from a real process."""
+    code = ("import sys, record.cli.verify as v, scps.cli as c\n"
+            "def run(args): raise AttributeError('no such attribute')\n"
+            "v.run = run\nsys.exit(c.main(['verify', 'x.mcap']))\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 70
+    assert result.stderr == ("scps verify: internal error (a bug in scps, please report it): "
+                             "AttributeError: no such attribute; run again with SCPS_DEBUG=1 "
+                             "for the traceback\n")

@@ -226,9 +226,9 @@ class FunctionAgent:
 
     def __post_init__(self) -> None:
         if not callable(self.function):
-            raise ValueError(f"FunctionAgent: function must be callable, got {self.function!r}")
+            raise ScpsError(f"FunctionAgent: function must be callable, got {self.function!r}")
         if self.output not in OUTPUTS:
-            raise ValueError(f"FunctionAgent: output must be one of {OUTPUTS}, got {self.output!r}")
+            raise ScpsError(f"FunctionAgent: output must be one of {OUTPUTS}, got {self.output!r}")
         if not self.name:
             self.name = _qualified_name(self.function)
         if not self.sha256:

@@ -20,6 +20,7 @@ import numpy as np
 from record.agents.policy import FunctionAgent, QPolicy, load_agent
 from record.logs.metadata import policy_period_s
 from record.sim.scenes import scene_from_env
+from scps.errors import FieldError
 from scps.history import EpisodeState
 from scps.scene import SceneBatch
 from scps.supervisor import Decision, Supervisor
@@ -39,7 +40,7 @@ def as_agent(agent: Any, *, output: str = "q_values") -> QPolicy | FunctionAgent
         output: what a callable returns, ``q_values`` or ``probs`` (ignored otherwise).
 
     Raises:
-        ValueError: anything else (ModelError for a bad zip).
+        FieldError: anything else (ModelError for a bad zip).
     """
     if isinstance(agent, QPolicy | FunctionAgent):
         return agent
@@ -47,7 +48,7 @@ def as_agent(agent: Any, *, output: str = "q_values") -> QPolicy | FunctionAgent
         return load_agent(agent)
     if callable(agent):
         return FunctionAgent(agent, output=output)
-    raise ValueError(f"agent must be an SB3 zip path, a loaded agent or a callable "
+    raise FieldError("agent", f"must be an SB3 zip path, a loaded agent or a callable "
                      f"obs -> q_values | probs, got {type(agent).__name__}")
 
 
@@ -77,7 +78,7 @@ class SupervisedPolicy:
                  Callable[[np.ndarray], Any], supervisor: Supervisor, *,
                  output: str = "q_values", rng: np.random.Generator | None = None) -> None:
         if not isinstance(supervisor, Supervisor):
-            raise ValueError(f"supervisor must be a scps.Supervisor, got {type(supervisor).__name__}")
+            raise FieldError("supervisor", f"must be a scps.Supervisor, got {type(supervisor).__name__}")
         self.agent = as_agent(agent, output=output)
         self.supervisor = supervisor
         self.rng = rng

@@ -37,7 +37,7 @@ from record.runner.run import metadata_record
 from record.runner.supervised import SupervisedPolicy
 from record.sim.scenes import env_name, live_scene_columns, scene_from_env
 from scps.costs import custom_term_names
-from scps.errors import ScpsError
+from scps.errors import FieldError, ScpsError
 from scps.history import EpisodeState
 from scps.scene import SceneBatch
 from scps.supervisor import Assessment, Decision, Supervisor
@@ -71,12 +71,12 @@ class SupervisedEnv(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructor
         supervisor: the supervisor whose profile and filter define costs and the mask.
 
     Raises:
-        ValueError: ``supervisor`` is not a :class:`scps.Supervisor`.
+        FieldError: ``supervisor`` is not a :class:`scps.Supervisor`.
     """
 
     def __init__(self, env: gym.Env[Any, Any], supervisor: Supervisor) -> None:
         if not isinstance(supervisor, Supervisor):
-            raise ValueError(f"supervisor must be a scps.Supervisor, got {type(supervisor).__name__}")
+            raise FieldError("supervisor", f"must be a scps.Supervisor, got {type(supervisor).__name__}")
         gym.utils.RecordConstructorArgs.__init__(self, supervisor=supervisor)
         gym.Wrapper.__init__(self, env)
         self.supervisor = supervisor

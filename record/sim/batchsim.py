@@ -47,7 +47,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from scps.errors import ScpsError
+from scps.errors import FieldError, ScpsError
 
 ENV_IDS = ("highway-fast-v0", "highway-v0")
 """Environments whose configurations :class:`BatchHighway` can simulate."""
@@ -255,7 +255,7 @@ class BatchHighway:
         if reason is not None:
             raise UnsupportedConfigError(reason)
         if batch < 1:
-            raise ValueError(f"batch must be >= 1, got {batch}")
+            raise FieldError("batch", f"must be >= 1, got {batch}")
         self.config = full_config(env_id, overrides)
         self.env_id = env_id
         self.batch = batch
@@ -306,7 +306,7 @@ class BatchHighway:
 
         rows = list(range(self.batch)) if envs is None else [int(e) for e in envs]
         if len(rows) != len(seeds):
-            raise ValueError(f"{len(seeds)} seeds for {len(rows)} environments")
+            raise FieldError("seeds", f": {len(seeds)} seeds for {len(rows)} environments")
         for row, seed in zip(rows, seeds, strict=True):
             self.reset_row(row, seeding.np_random(int(seed))[0])
         return self.observe()
