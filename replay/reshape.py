@@ -16,7 +16,6 @@ before that step (not what the replayed decisions would have done).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +30,8 @@ from scps.costs import CONSTRAINT_NAMES, NORM_NAMES, profile_terms
 from scps.errors import FieldError, ScpsError
 from scps.history import SEPARATOR
 from scps.profiles import Profile, load_profile
-from scps.shaping import METHODS, ShapeResult, shape
+from scps.settings import ShapingSettings, positive
+from scps.shaping import ShapeResult, shape
 from scps.supervisor import softmax
 
 FloatArray = NDArray[np.float64]
@@ -42,7 +42,8 @@ class ReplaySettings:
     """Everything that determines a re-shaping.
 
     Attributes:
-        method: one of :data:`scps.shaping.METHODS`.
+        method: one of :data:`scps.settings.METHODS` (with delta, beta, filter and temperature
+            the :class:`~scps.settings.ShapingSettings`, :meth:`shaping`).
         delta: KL budget (nats, > 0) of ``adaptive``.
         beta: temperature (> 0) of ``fixed``.
         filter: apply the permissible-action filter.
@@ -58,6 +59,11 @@ class ReplaySettings:
     profile: Profile
     temperature: float
     dt_s: float = 1.0
+
+    def shaping(self) -> ShapingSettings:
+        """The shaping settings (everything but the profile)."""
+        return ShapingSettings(method=self.method, delta=self.delta, beta=self.beta,
+                               filter=self.filter, temperature=self.temperature)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form (the profile by name)."""
@@ -106,13 +112,6 @@ def logged_settings(metadata: Mapping[str, str], source: str | Path = "the log")
                           temperature=float(config.temperature), dt_s=meta.dt_s)
 
 
-def _positive(name: str, value: float) -> float:
-    """``value`` if it is a finite number > 0, else raise FieldError naming ``name``."""
-    if not (math.isfinite(value) and value > 0.0):
-        raise FieldError(name, f"must be a finite number > 0, got {value:g}")
-    return value
-
-
 def override_settings(logged: ReplaySettings, *, method: str | None = None,
                       delta: float | None = None, beta: float | None = None,
                       filter: bool | None = None, profile: str | None = None,
@@ -129,19 +128,15 @@ def override_settings(logged: ReplaySettings, *, method: str | None = None,
         temperature: softmax temperature, > 0.
 
     Raises:
-        ScpsError: unknown method, a value <= 0 or not finite, an unknown or invalid profile.
+        FieldError: a bad setting (:meth:`scps.settings.ShapingSettings.validate`).
+        ScpsError: an unknown or invalid profile.
     """
-    if method is not None and method not in METHODS:
-        raise FieldError("method", f": unknown method {method!r}; choose one of "
-                         f"{', '.join(METHODS)}")
+    shaping = logged.shaping().replace(method=method, delta=delta, beta=beta, filter=filter,
+                                       temperature=temperature)
     return ReplaySettings(
-        method=logged.method if method is None else method,
-        delta=logged.delta if delta is None else _positive("delta", delta),
-        beta=logged.beta if beta is None else _positive("beta", beta),
-        filter=logged.filter if filter is None else filter,
+        method=shaping.method, delta=shaping.delta, beta=shaping.beta, filter=shaping.filter,
         profile=logged.profile if profile is None else load_profile(profile),
-        temperature=logged.temperature if temperature is None
-        else _positive("temperature", temperature),
+        temperature=shaping.temperature,
         dt_s=logged.dt_s,
     )
 
@@ -254,7 +249,7 @@ def sweep(base: FloatArray, costs: StepCosts, settings: ReplaySettings,
                          refs=("method",))
     if not deltas:
         raise FieldError("deltas", ": no KL budget given")
-    return [reshape(base, costs, settings, _positive("deltas", d)) for d in deltas]
+    return [reshape(base, costs, settings, positive("deltas", d)) for d in deltas]
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,7 @@ def stateful_terms(terms: Iterable[CostTerm]) -> tuple[CostTerm, ...]:
 def _period(dt_s: Any) -> float:
     if isinstance(dt_s, bool) or not isinstance(dt_s, int | float | np.integer | np.floating) \
             or not (np.isfinite(dt_s) and dt_s > 0):
-        raise ValueError(f"dt_s (the policy period) must be a finite number of seconds > 0, "
+        raise ScpsError(f"dt_s (the policy period) must be a finite number of seconds > 0, "
                          f"got {dt_s!r}")
     return float(dt_s)
 
@@ -79,7 +79,7 @@ class EpisodeState:
         fresh :func:`initial_state` for the rows whose episode restarts."""
         rows = np.asarray(index, dtype=np.intp)
         if len(rows) != other.rows or set(other.terms) != set(self.terms):
-            raise ValueError(f"replace_rows: {len(rows)} rows from a state of {other.rows} rows "
+            raise ScpsError(f"replace_rows: {len(rows)} rows from a state of {other.rows} rows "
                              f"and terms {sorted(other.terms)} (this one: {sorted(self.terms)})")
         out: dict[str, State] = {}
         for name, state in self.terms.items():
@@ -107,7 +107,7 @@ class EpisodeState:
     def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> EpisodeState:
         """The state :meth:`to_arrays` wrote (dtypes and values exactly)."""
         if DT_KEY not in arrays or ROWS_KEY not in arrays:
-            raise ValueError(f"an EpisodeState needs {DT_KEY!r} and {ROWS_KEY!r}; got the keys "
+            raise ScpsError(f"an EpisodeState needs {DT_KEY!r} and {ROWS_KEY!r}; got the keys "
                              f"{sorted(arrays)}")
         terms: dict[str, State] = {}
         rows = int(arrays[ROWS_KEY])
@@ -116,10 +116,10 @@ class EpisodeState:
                 continue
             name, sep, key = flat.partition(SEPARATOR)
             if not sep:
-                raise ValueError(f"EpisodeState array {flat!r} is not named <term>.<name>")
+                raise ScpsError(f"EpisodeState array {flat!r} is not named <term>.<name>")
             value = np.asarray(value)
             if value.ndim == 0 or len(value) != rows:
-                raise ValueError(f"EpisodeState array {flat!r} has shape {value.shape}, "
+                raise ScpsError(f"EpisodeState array {flat!r} has shape {value.shape}, "
                                  f"expected {rows} rows")
             terms.setdefault(name, {})[key] = _frozen(np.array(value))
         return cls(_period(float(arrays[DT_KEY])), rows, terms)
@@ -145,7 +145,7 @@ def initial_state(terms: Iterable[CostTerm], rows: int, dt_s: float) -> EpisodeS
         CostTermError: a term's ``initial`` raised or returned a bad state.
     """
     if isinstance(rows, bool) or not isinstance(rows, int | np.integer) or rows < 0:
-        raise ValueError(f"rows must be an integer >= 0, got {rows!r}")
+        raise ScpsError(f"rows must be an integer >= 0, got {rows!r}")
     period = _period(dt_s)
     return EpisodeState(period, int(rows), {term.name: term.initial(int(rows))
                                             for term in stateful_terms(terms)})
@@ -154,11 +154,11 @@ def initial_state(terms: Iterable[CostTerm], rows: int, dt_s: float) -> EpisodeS
 def stack_states(states: Sequence[EpisodeState]) -> EpisodeState:
     """One state of the rows of ``states``, in order (same terms and period)."""
     if not states:
-        raise ValueError("stack_states needs at least one state")
+        raise ScpsError("stack_states needs at least one state")
     first = states[0]
     for other in states[1:]:
         if other.dt_s != first.dt_s or set(other.terms) != set(first.terms):
-            raise ValueError("stack_states: states of different periods or terms")
+            raise ScpsError("stack_states: states of different periods or terms")
     return EpisodeState(first.dt_s, sum(s.rows for s in states), {
         name: {key: _frozen(np.concatenate([s.terms[name][key] for s in states]))
                for key in state} for name, state in first.terms.items()})
@@ -173,13 +173,13 @@ def check_state(state: Any, terms: Iterable[CostTerm], rows: int, where: str) ->
     """
     names = [term.name for term in stateful_terms(terms)]
     if not isinstance(state, EpisodeState):
-        raise ValueError(f"{where}: state must be a scps.EpisodeState (from "
+        raise ScpsError(f"{where}: state must be a scps.EpisodeState (from "
                          f"Supervisor.initial_state), got {type(state).__name__}")
     if sorted(state.terms) != sorted(names):
-        raise ValueError(f"{where}: the state holds the terms {sorted(state.terms)}, but the "
+        raise ScpsError(f"{where}: the state holds the terms {sorted(state.terms)}, but the "
                          f"profile's stateful terms are {sorted(names)}")
     if state.rows != rows:
-        raise ValueError(f"{where}: the state has {state.rows} rows for {rows} states")
+        raise ScpsError(f"{where}: the state has {state.rows} rows for {rows} states")
     return state
 
 

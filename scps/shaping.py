@@ -45,7 +45,6 @@ most ``MAX_THREADS``). Results are bit-identical for any number of threads.
 from __future__ import annotations
 
 import enum
-import numbers
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,6 +53,7 @@ from typing import Any, Final, TypeAlias
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from scps import settings
 from scps.errors import FieldError, ScpsError
 from scps.pools import thread_pool
 
@@ -63,7 +63,8 @@ BranchArray: TypeAlias = NDArray[np.int8]
 IndexArray: TypeAlias = NDArray[np.intp]
 
 #: Valid values of ``shape(..., method=...)``.
-METHODS: Final = ("unsupervised", "filter", "naive", "adaptive", "fixed", "projection")
+#: every shaping method (defined with the settings, :data:`scps.settings.METHODS`)
+METHODS: Final = settings.METHODS
 #: A row of ``probs`` must sum to 1 within this absolute tolerance.
 ROW_SUM_TOL: Final = 1e-6
 #: Costs within this fraction of the state's largest permissible cost count as equal.
@@ -307,12 +308,13 @@ def shape(
         A :class:`ShapeResult`; see its attributes for shapes.
 
     Raises:
-        ScpsError: (a ``ValueError``) naming the invalid argument and the problem.
+        FieldError: (a ``ValueError``) naming the invalid argument and the problem
+            (:meth:`scps.settings.ShapingSettings.validate` for the settings).
     """
-    shaper = _SHAPERS[_check_method(method)]
-    kl_budget = _check_positive("delta", delta)
-    temperature = _check_positive("beta", beta)
-    use_filter = _check_filter(filter)
+    checked = settings.ShapingSettings(method=method, delta=delta, beta=beta,
+                                       filter=filter).validate()
+    shaper = _SHAPERS[checked.method]
+    kl_budget, temperature, use_filter = checked.delta, checked.beta, checked.filter
     probs_2d, cost_2d, violation_2d, one_state = _validated_arrays(probs, cost, violation)
     n_states = probs_2d.shape[0]
     outputs = _Outputs.empty(*probs_2d.shape)
@@ -374,36 +376,12 @@ def _reported_kl(method: str, shaped: _Shaped, problem: _Problem) -> FloatArray:
 # ----------------------------------------------------------------------------- validation
 
 
-def _check_method(method: object) -> str:
-    """Return ``method`` if it names a method, else raise."""
-    if not isinstance(method, str) or method not in METHODS:
-        raise ScpsError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
-    return method
-
-
-def _check_positive(name: str, value: object) -> float:
-    """Return ``value`` as a float if it is a finite real number > 0, else raise."""
-    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
-        raise FieldError(name, f"must be a finite real number > 0, got {value!r}")
-    number = float(value)
-    if not np.isfinite(number) or number <= 0.0:
-        raise FieldError(name, f"must be a finite real number > 0, got {value!r}")
-    return number
-
-
-def _check_filter(value: object) -> bool:
-    """Return ``value`` as a bool if it is one, else raise."""
-    if not isinstance(value, bool | np.bool_):
-        raise ScpsError(f"filter must be a bool, got {value!r}")
-    return bool(value)
-
-
 def _as_float_array(name: str, values: ArrayLike) -> FloatArray:
     """Convert one input to a float64 array, naming it on failure."""
     try:
         return np.asarray(values, dtype=np.float64)
     except (TypeError, ValueError) as error:
-        raise ScpsError(f"{name} must be a numeric array: {error}") from error
+        raise FieldError(name, f"must be a numeric array: {error}") from error
 
 
 def _check_values(name: str, array: FloatArray) -> None:
@@ -412,9 +390,9 @@ def _check_values(name: str, array: FloatArray) -> None:
         return
     lowest, highest = array.min(), array.max()
     if not (np.isfinite(lowest) and np.isfinite(highest)):
-        raise ScpsError(f"{name} contains NaN or inf values")
+        raise FieldError(name, "contains NaN or inf values")
     if lowest < 0.0:
-        raise ScpsError(f"{name} contains negative values (min {lowest:.6g})")
+        raise FieldError(name, f"contains negative values (min {lowest:.6g})")
 
 
 def _validated_arrays(
@@ -438,14 +416,13 @@ def _validated_arrays(
     }
     reference = arrays["probs"]
     if reference.ndim not in (1, 2):
-        raise ScpsError(f"probs must be 1-D (K,) or 2-D (N, K), got ndim={reference.ndim}")
+        raise FieldError("probs", f"must be 1-D (K,) or 2-D (N, K), got ndim={reference.ndim}")
     for name, array in arrays.items():
         if array.shape != reference.shape:
-            raise ScpsError(
-                f"{name} shape {array.shape} does not match probs shape {reference.shape}"
-            )
+            raise FieldError(name, f"shape {array.shape} does not match {{probs}} shape "
+                             f"{reference.shape}", refs=("probs",))
     if reference.shape[-1] == 0:
-        raise ScpsError("probs has K=0 actions; need at least one action")
+        raise FieldError("probs", "has K=0 actions; need at least one action")
     for name, array in arrays.items():
         _check_values(name, array)
     probs_2d, cost_2d, violation_2d = (np.atleast_2d(a) for a in arrays.values())
@@ -457,8 +434,9 @@ def _check_row_sums(probs: FloatArray, first_row: int, one_state: bool) -> None:
     sums = probs.sum(axis=0)
     bad = _true_indices(np.abs(sums - 1.0) > ROW_SUM_TOL)
     if bad.size:
-        where = "probs" if one_state else f"probs row {first_row + int(bad[0])}"
-        raise ScpsError(f"{where} sums to {float(sums[bad[0]])!r}, not 1 within {ROW_SUM_TOL:g}")
+        row = "" if one_state else f"row {first_row + int(bad[0])} "
+        raise FieldError("probs", f"{row}sums to {float(sums[bad[0]])!r}, not 1 within "
+                         f"{ROW_SUM_TOL:g}")
 
 
 def _action_major(block: FloatArray) -> FloatArray:

@@ -28,7 +28,6 @@ that keep it for you.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -37,10 +36,12 @@ import numpy as np
 import numpy.typing as npt
 
 from scps.costs import ACTION_NAMES, CostBreakdown, evaluate_terms, profile_terms
+from scps.errors import FieldError
 from scps.history import EpisodeState, advance, check_state, initial_state, stateful_terms
 from scps.profiles import Profile, load_profile
 from scps.scene import SceneBatch
-from scps.shaping import METHODS, Branch, shape
+from scps.settings import DEFAULTS, ShapingSettings
+from scps.shaping import Branch, shape
 from scps.terms import CostTerm
 
 FloatArray = npt.NDArray[np.float64]
@@ -130,21 +131,13 @@ class Decision(Assessment):
             next_state=None if self.next_state is None else self.next_state.take(i))
 
 
-def _positive(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise ValueError(f"Supervisor: {name} must be a number, got {value!r}")
-    if not (math.isfinite(float(value)) and float(value) > 0):
-        raise ValueError(f"Supervisor: {name} must be a finite number > 0, got {value!r}")
-    return float(value)
-
-
 def _profile(value: object) -> Profile:
     if isinstance(value, Profile):
         return value
     if isinstance(value, str | os.PathLike):
         return load_profile(value)
-    raise ValueError(f"Supervisor: profile must be a Profile, a shipped profile name or a TOML "
-                     f"path, got {type(value).__name__}")
+    raise FieldError("profile", f"must be a Profile, a shipped profile name or a TOML path, got "
+                     f"{type(value).__name__}")
 
 
 class Supervisor:
@@ -160,25 +153,30 @@ class Supervisor:
             (not applied to given probabilities).
 
     Raises:
-        ValueError: naming the bad argument (ScpsError / ProfileError for a bad profile).
+        FieldError: naming the bad argument (:meth:`scps.settings.ShapingSettings.validate`;
+            ProfileError for a bad profile).
     """
 
     def __init__(self, profile: Profile | str | os.PathLike[str] = "cautious", *,
-                 method: str = "adaptive", delta: float = 0.1, beta: float = 0.1,
-                 filter: bool = True, temperature: float = 1.0) -> None:
-        if method not in METHODS:
-            raise ValueError(f"Supervisor: unknown method {method!r}; choose one of "
-                             f"{', '.join(METHODS)}")
-        if not isinstance(filter, bool | np.bool_):
-            raise ValueError(f"Supervisor: filter must be True or False, got {filter!r}")
+                 method: str = DEFAULTS.method, delta: float = DEFAULTS.delta,
+                 beta: float = DEFAULTS.beta, filter: bool = DEFAULTS.filter,
+                 temperature: float = DEFAULTS.temperature) -> None:
+        settings = ShapingSettings(method=method, delta=delta, beta=beta, filter=filter,
+                                   temperature=temperature).validate()
         self.profile = _profile(profile)
-        self.method = method
-        self.delta = _positive("delta", delta)
-        self.beta = _positive("beta", beta)
-        self.filter = bool(filter)
-        self.temperature = _positive("temperature", temperature)
+        self.method = settings.method
+        self.delta = settings.delta
+        self.beta = settings.beta
+        self.filter = settings.filter
+        self.temperature = settings.temperature
         # (profile, its terms ready to call): loaded on first use, again if profile is replaced
         self._terms: tuple[Profile, tuple[CostTerm, ...]] | None = None
+
+    @property
+    def settings(self) -> ShapingSettings:
+        """The shaping settings (everything but the profile) as one value."""
+        return ShapingSettings(method=self.method, delta=self.delta, beta=self.beta,
+                               filter=self.filter, temperature=self.temperature)
 
     def terms(self) -> tuple[CostTerm, ...]:
         """The profile's terms, ready to call (loaded once, again if ``profile`` is replaced)."""
@@ -216,7 +214,7 @@ class Supervisor:
         if state is None:
             names = self.stateful_names
             if names:
-                raise ValueError(f"Supervisor.{where}: profile {self.profile.name!r} has "
+                raise FieldError("state", f": Supervisor.{where}: profile {self.profile.name!r} has "
                                  f"stateful terms ({', '.join(names)}): pass state="
                                  "supervisor.initial_state(dt_s=...) at the episode's start "
                                  "and decision.next_state after each step")
@@ -319,15 +317,16 @@ class Supervisor:
               probs: npt.ArrayLike | None) -> tuple[FloatArray, FloatArray]:
         """(Q-values or (B, 0), base distribution), both (B, K) float64."""
         if (q_values is None) == (probs is None):
-            raise ValueError("give exactly one of q_values and probs")
+            raise FieldError("q_values", ": give exactly one of {q_values} and {probs}",
+                             refs=("q_values", "probs"))
         name, given = ("q_values", q_values) if q_values is not None else ("probs", probs)
         values = _floats(name, given)
         if values.shape != (n_states, NUM_ACTIONS):
-            raise ValueError(f"{name} must have shape ({n_states}, {NUM_ACTIONS}) for "
+            raise FieldError(name, f"must have shape ({n_states}, {NUM_ACTIONS}) for "
                              f"{n_states} states and the {NUM_ACTIONS} actions "
                              f"{', '.join(ACTION_NAMES)}; got {values.shape}")
         if not np.isfinite(values).all():
-            raise ValueError(f"{name} must be finite, got {values[~np.isfinite(values)][0]!r}")
+            raise FieldError(name, f"must be finite, got {values[~np.isfinite(values)][0]!r}")
         if name == "q_values":
             return values, softmax(values, self.temperature)
         return np.zeros((n_states, 0)), values  # shape() checks the rows of probs
@@ -338,24 +337,25 @@ def _check_call(scenes: object, rng: object, *, one_state: bool) -> None:
     SceneBatch of exactly one state) and :meth:`Supervisor.decide_batch` (any SceneBatch)."""
     if one_state and not (isinstance(scenes, SceneBatch) and len(scenes) == 1):
         got = f"{len(scenes)} states" if isinstance(scenes, SceneBatch) else type(scenes).__name__
-        raise ValueError(f"scene must be a SceneBatch of one state, got {got} "
+        raise FieldError("scene", f"must be a SceneBatch of one state, got {got} "
                          "(decide_batch takes B states)")
     if not isinstance(scenes, SceneBatch):
-        raise ValueError(f"decide_batch: scenes must be a SceneBatch, got {type(scenes).__name__}")
+        raise FieldError("scenes", f"must be a SceneBatch, got {type(scenes).__name__}")
     if rng is not None and not isinstance(rng, np.random.Generator):
-        raise ValueError(f"rng must be a numpy.random.Generator or None, got {type(rng).__name__}")
+        raise FieldError("rng", f"must be a numpy.random.Generator or None, got "
+                         f"{type(rng).__name__}")
 
 
 def _floats(name: str, values: object) -> FloatArray:
     try:
         return np.asarray(values, dtype=np.float64)
     except (TypeError, ValueError) as err:
-        raise ValueError(f"{name} must be an array of numbers: {err}") from None
+        raise FieldError(name, f"must be an array of numbers: {err}") from None
 
 
 def _vector(name: str, values: npt.ArrayLike) -> FloatArray:
     array = _floats(name, values)
     if array.ndim != 1:
-        raise ValueError(f"decide: {name} must be a 1-D array of {NUM_ACTIONS} values, got "
-                         f"shape {array.shape} (decide_batch takes (B, K))")
+        raise FieldError(name, f"must be a 1-D array of {NUM_ACTIONS} values, got shape "
+                         f"{array.shape} (decide_batch takes (B, K))")
     return array

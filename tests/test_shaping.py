@@ -26,6 +26,7 @@ from scipy.optimize import minimize
 from shaping_reference import reference_shape
 
 from scps import shaping
+from scps.errors import FieldError
 from scps.shaping import METHODS, Branch, ShapeResult, shape
 
 FloatArray = NDArray[np.float64]
@@ -573,24 +574,26 @@ def call(**overrides: object) -> ShapeResult:
         ({"probs": np.array([0.5, 0.4]), "cost": np.zeros(2), "violation": np.zeros(2)},
          r"probs sums to 0\.9"),
         ({"probs": [["a", "b"]]}, "probs must be a numeric array"),
-        ({"delta": 0.0}, "delta must be a finite real number > 0"),
+        ({"delta": 0.0}, "delta must be a finite number > 0"),
         ({"delta": -1.0}, "delta must be"),
         ({"delta": math.nan}, "delta must be"),
         ({"delta": math.inf}, "delta must be"),
         ({"delta": "0.1"}, "delta must be"),
-        ({"beta": 0.0}, "beta must be a finite real number > 0"),
+        ({"beta": 0.0}, "beta must be a finite number > 0"),
         ({"beta": -2}, "beta must be"),
         ({"beta": math.inf}, "beta must be"),
         ({"beta": math.nan}, "beta must be"),
-        ({"method": "bogus"}, r"unknown method 'bogus'; valid methods: unsupervised, filter, "
+        ({"method": "bogus"}, r"^method: unknown method 'bogus'; choose one of unsupervised, filter, "
                               r"naive, adaptive, fixed, projection"),
-        ({"filter": 1}, "filter must be a bool"),
-        ({"filter": "yes"}, "filter must be a bool"),
+        ({"filter": 1}, "filter must be True or False"),
+        ({"filter": "yes"}, "filter must be True or False"),
     ],
 )
 def test_invalid_input_raises(overrides: dict[str, object], message: str) -> None:
-    with pytest.raises(ValueError, match=message):
+    """One exception type, naming the bad argument."""
+    with pytest.raises(FieldError, match=message) as caught:
         call(**overrides)
+    assert caught.value.field == next(iter(overrides))
 
 
 @pytest.mark.parametrize("threads", ["1", "4"])

@@ -19,6 +19,7 @@ from record.sim.scenes import scenes_from_columns
 from replay.reshape import logged_settings
 from scps import Branch, Decision, Supervisor, load_profile, make_scene, softmax
 from scps.costs import evaluate
+from scps.errors import FieldError, ScpsError
 from scps.profiles import shipped_profiles
 from scps.shaping import METHODS, shape
 
@@ -143,8 +144,12 @@ def test_softmax_is_the_core_one() -> None:
     ({"delta": "0.1"}, "delta"),
 ])
 def test_bad_constructor_arguments_name_the_argument(kwargs: dict[str, Any], word: str) -> None:
-    with pytest.raises(ValueError, match=word):
+    with pytest.raises(ScpsError, match=word) as caught:
         Supervisor(**kwargs)
+    if isinstance(caught.value, FieldError):
+        assert caught.value.field == next(iter(kwargs))
+    else:  # a profile that does not exist
+        assert kwargs == {"profile": "no-such"}
 
 
 @pytest.mark.parametrize(("kwargs", "word"), [
@@ -154,15 +159,15 @@ def test_bad_constructor_arguments_name_the_argument(kwargs: dict[str, Any], wor
     ({"probs": np.full(5, 0.2), "rng": 3}, "rng"), ({"q_values": ["a"] * 5}, "q_values"),
 ])
 def test_bad_decide_arguments_name_the_argument(kwargs: dict[str, Any], word: str) -> None:
-    with pytest.raises(ValueError, match=word):
+    with pytest.raises(FieldError, match=word):
         Supervisor().decide(_scene(), **kwargs)
 
 
 def test_decide_takes_one_state_only() -> None:
     scenes = scenes_from_columns(episode_records(FIXTURES[0])[0].columns)
-    with pytest.raises(ValueError, match="scene"):
+    with pytest.raises(FieldError, match="^scene must be a SceneBatch of one state"):
         Supervisor().decide(scenes, q_values=np.zeros(5))
-    with pytest.raises(ValueError, match="scenes"):
+    with pytest.raises(FieldError, match="^scenes must be a SceneBatch"):
         Supervisor().decide_batch("scene", q_values=np.zeros((1, 5)))  # type: ignore[arg-type]
     with pytest.raises(TypeError):
         Supervisor().decide(scenes[0], q_values=np.zeros(5))[0]

@@ -14,14 +14,15 @@ FIELD_FLAGS = {"base_seed": "--seed", "filter": "--no-filter"}
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``scps record``."""
-    from record.runner.config import RunConfig
+    from record.agents.policy import OUTPUTS
+    from record.runner.config import BACKENDS, SIM_CHOICES, RunConfig
+    from scps.settings import METHODS
 
     d = RunConfig()
     add = parser.add_argument
     add("--env", default=d.env, help="in-distribution | zero-shot | FILE.json of highway-env "
         f"overrides, keys as in docs/semantics.md ({d.env})")
-    add("--method", default=d.method, help="unsupervised | filter | naive | adaptive | fixed | "
-        f"projection ({d.method})")
+    add("--method", default=d.method, help=f"{' | '.join(METHODS)} ({d.method})")
     add("--profile", default=d.profile, help=f"profile name or TOML path ({d.profile})")
     add("--delta", type=float, default=d.delta, help=f"KL budget of adaptive ({d.delta})")
     add("--beta", type=float, default=d.beta, help=f"temperature of fixed ({d.beta})")
@@ -31,7 +32,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--policy", default=d.policy, metavar="MODULE:FUNCTION",
         help="your own policy function obs -> q_values | probs instead of --model (imports and "
         "runs that module)")
-    add("--policy-output", default=d.policy_output, choices=("q_values", "probs"),
+    add("--policy-output", default=d.policy_output, choices=OUTPUTS,
         help=f"what --policy returns ({d.policy_output})")
     add("--episodes", type=int, default=d.episodes, help=f"episodes per experiment ({d.episodes})")
     add("--experiments", type=int, default=1, help="experiments per configuration (1)")
@@ -46,13 +47,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help=f"softmax temperature of the base policy ({d.temperature})")
     add("--grid", default=None,
         help="'paper' (Tables 2, 3, 5 and the Fig. 3 sweep) or a grid TOML file")
-    add("--backend", choices=("local", "ray"), default="local",
+    add("--backend", choices=BACKENDS, default=BACKENDS[0],
         help="local: processes on this machine (default); ray: Ray tasks, on a local instance "
         "with --workers CPUs or on --ray-address (needs pip install 'scps[ray]')")
     add("--ray-address", default=None, metavar="ADDR",
         help="Ray cluster to run on with --backend ray, e.g. ray://head:10001 or auto "
         "(default: start a local instance)")
-    add("--sim", choices=("auto", "batch", "highway-env"), default="auto",
+    add("--sim", choices=SIM_CHOICES, default=SIM_CHOICES[0],
         help="simulator: the bit-exact batch simulator (record.sim.batchsim) where it supports the "
         "environment, else highway-env (auto); logs are byte-identical either way")
     add("--no-progress", action="store_true", help="no progress bar")
@@ -62,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``scps record``."""
     from record.runner.config import RunConfig, Task, task_path
     from record.runner.grid import resolve_grid
-    from record.runner.run import MAX_WORKERS, run_tasks, summary_table
+    from record.runner.run import run_tasks, summary_table
     from record.sim import fastsim
     from record.sim.envs import fast_sim_enabled
     from scps.errors import ScpsError
@@ -77,9 +78,6 @@ def run(args: argparse.Namespace) -> int:
     configs = resolve_grid(args.grid, base) if args.grid else [base]
     if args.experiments < 1:
         raise ScpsError(f"--experiments must be >= 1, got {args.experiments}")
-    if not 1 <= args.workers <= MAX_WORKERS:
-        raise ScpsError(f"--workers must be in 1..{MAX_WORKERS} (four per core), "
-                        f"got {args.workers}")
     single_file = args.out.suffix == ".mcap"
     if single_file and (len(configs) > 1 or args.experiments > 1):
         raise ScpsError("--out X.mcap takes one configuration and one experiment; "

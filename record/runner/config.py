@@ -3,20 +3,29 @@
 from __future__ import annotations
 
 import json
-import math
+import os
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
+from record.agents.policy import OUTPUTS
 from scps.errors import FieldError
 from scps.resources import shipped_path
-from scps.shaping import METHODS
+from scps.settings import DEFAULTS, ShapingSettings
 
 #: the shipped base policy (record/data/models/README.md)
 DEFAULT_MODEL = shipped_path("record", "data", "models", "highway_dqn", "model.zip")
 #: the authors' base seed: episode seed = (239 * 10 + experiment) * 1000 + episode
 AUTHORS_BASE_SEED = 239
 
+
+#: where episodes run: processes on this machine, or Ray tasks (record.runner.ray_backend)
+BACKENDS: Final = ("local", "ray")
+#: the simulators: the batch simulator where it reproduces the environment, else highway-env
+#: (auto), or one of them
+SIM_CHOICES: Final = ("auto", "batch", "highway-env")
+#: the most worker processes the local backend starts: four per core
+MAX_WORKERS: Final = 4 * (os.cpu_count() or 1)
 
 #: the largest episode seed (seeds are stored as 64-bit integers and read as signed ones)
 MAX_SEED = 2 ** 63 - 1
@@ -103,7 +112,8 @@ class RunConfig:
 
     Attributes:
         env: ``in-distribution``, ``zero-shot`` or a JSON file of highway-env overrides.
-        method: shaping method (scps.shaping.METHODS).
+        method: shaping method (scps.settings.METHODS); with delta, beta, filter and
+            temperature the :class:`~scps.settings.ShapingSettings` (:meth:`shaping`).
         profile: shipped profile name or TOML path.
         delta: KL budget of ``adaptive``.
         beta: temperature of ``fixed``.
@@ -114,41 +124,40 @@ class RunConfig:
         temperature: softmax temperature turning Q-values into the base distribution.
         sample: draw the executed action from the final distribution instead of its arg-max.
         policy: ``package.module:function`` of a user's own policy (replaces ``model``), or "".
-        policy_output: what ``policy`` returns, ``q_values`` or ``probs``.
+        policy_output: what ``policy`` returns, one of ``record.agents.policy.OUTPUTS``.
     """
 
     env: str = "in-distribution"
-    method: str = "adaptive"
+    method: str = DEFAULTS.method
     profile: str = "cautious"
-    delta: float = 0.1
-    beta: float = 0.1
-    filter: bool = True
+    delta: float = DEFAULTS.delta
+    beta: float = DEFAULTS.beta
+    filter: bool = DEFAULTS.filter
     model: Path = DEFAULT_MODEL
     episodes: int = 100
     base_seed: int = AUTHORS_BASE_SEED
-    temperature: float = 1.0
+    temperature: float = DEFAULTS.temperature
     sample: bool = False
     policy: str = ""
-    policy_output: str = "q_values"
+    policy_output: str = OUTPUTS[0]
 
     def validate(self) -> None:
         """Raise :class:`~scps.errors.FieldError` naming the first bad field."""
-        if self.method not in METHODS:
-            raise FieldError("method", f": unknown method {self.method!r}; choose one of "
-                             f"{', '.join(METHODS)}")
-        for name in ("delta", "beta", "temperature"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) \
-                    or not (math.isfinite(value) and value > 0):
-                raise FieldError(name, f"must be a finite number > 0, got {value}")
+        self.shaping().validate()
         if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) \
                 or not 1 <= self.episodes <= 1000:
             raise FieldError("episodes", f"must be in 1..1000, got {self.episodes}")
         if isinstance(self.base_seed, bool) or not isinstance(self.base_seed, int) \
                 or self.base_seed < 0:
             raise FieldError("base_seed", f"must be an integer >= 0, got {self.base_seed!r}")
-        if self.policy_output not in ("q_values", "probs"):
-            raise FieldError("policy_output", f"must be q_values or probs, got {self.policy_output!r}")
+        if self.policy_output not in OUTPUTS:
+            raise FieldError("policy_output", f"must be {' or '.join(OUTPUTS)}, got "
+                             f"{self.policy_output!r}")
+
+    def shaping(self) -> ShapingSettings:
+        """The shaping settings of this configuration (not validated)."""
+        return ShapingSettings(method=self.method, delta=self.delta, beta=self.beta,
+                               filter=self.filter, temperature=self.temperature)
 
     def key(self) -> ConfigKey:
         """The typed identity of this configuration (what its log's metadata records)."""

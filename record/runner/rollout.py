@@ -95,22 +95,6 @@ def _stack(steps: list[dict[str, Any]], n_actions: int,
     return columns
 
 
-def state_fields(env: Any, obs: np.ndarray, scene: dict[str, np.ndarray],
-                 decision: Decision) -> dict[str, Any]:
-    """The log fields of the state a decision is taken in (everything but the outcome).
-
-    Args:
-        env: the live environment, still in that state.
-        obs: the observation the agent saw.
-        scene: the state's ragged scene columns (:func:`record.sim.scenes.live_scene_columns`).
-        decision: the supervisor's decision in it.
-    """
-    fields = decision_fields(decision)
-    fields.update(observation=np.asarray(obs, dtype=np.float32), scene=scene,
-                  speed=float(env.unwrapped.vehicle.speed), ego_lane=int(ego_lanes(scene)[0]))
-    return fields
-
-
 def add_outcome(fields: dict[str, Any], *, episode: int, seed: int, step: int, dt_s: float,
                 reward: float, terminated: bool, truncated: bool, info: dict[str, Any]) -> bool:
     """Add the outcome of the executed action to a step's fields; return whether it ended."""
@@ -143,8 +127,9 @@ def episode_record(steps: list[dict[str, Any]], n_actions: int,
 class EpisodeSteps:
     """The log fields of one episode, step by step: the decision, then the environment's outcome.
 
-    Both simulators (highway-env and :mod:`record.sim.batchsim`) feed an episode through this one
-    object, so their logs are built by the same code.
+    Both simulators (highway-env and :mod:`record.sim.batchsim`) and a user's own loop
+    (:class:`record.runner.wrappers.LogRecorder`, through :meth:`of_policy`) feed an episode
+    through this one object, so their logs are built by the same code.
 
     Args:
         agent: a :class:`record.agents.policy.QPolicy` or any agent
@@ -165,27 +150,52 @@ class EpisodeSteps:
     def __init__(self, agent: Any, supervisor: Supervisor, task: Task, episode: int,
                  dt_s: float) -> None:
         config = task.config
-        self.policy = SupervisedPolicy(agent, supervisor)
-        self.supervisor, self.episode, self.dt_s = supervisor, episode, dt_s
-        self.seed = episode_seed(config.base_seed, task.experiment, episode)
-        self.rng = np.random.default_rng([config.base_seed, task.experiment, episode]) \
+        rng = np.random.default_rng([config.base_seed, task.experiment, episode]) \
             if config.sample else None
+        self._start(SupervisedPolicy(agent, supervisor), episode,
+                    episode_seed(config.base_seed, task.experiment, episode), dt_s, rng)
+
+    @classmethod
+    def of_policy(cls, policy: SupervisedPolicy, *, episode: int, seed: int,
+                  dt_s: float) -> EpisodeSteps:
+        """The episode of a caller's own loop: its reset seed as given, the decisions the
+        caller's ``policy`` takes (:meth:`observe`), drawn with the policy's generator."""
+        steps = cls.__new__(cls)
+        steps._start(policy, episode, seed, dt_s, policy.rng)
+        return steps
+
+    def _start(self, policy: SupervisedPolicy, episode: int, seed: int, dt_s: float,
+               rng: np.random.Generator | None) -> None:
+        self.policy, self.supervisor = policy, policy.supervisor
+        self.episode, self.seed, self.dt_s, self.rng = episode, seed, dt_s, rng
         self.steps: list[dict[str, Any]] = []
         self._pending: dict[str, Any] = {}
         # the episode's state for the profile's stateful terms (None without any)
-        self.state = supervisor.initial_state(dt_s=dt_s) if supervisor.stateful_names else None
+        self.state = self.supervisor.initial_state(dt_s=dt_s) \
+            if self.supervisor.stateful_names else None
         self._next_state = self.state
 
     def decide(self, obs: np.ndarray, scene: dict[str, np.ndarray], speed: float) -> int:
         """The supervised decision in the current state; returns the action to execute."""
         decision = self.policy.decide(obs, scenes_from_columns(scene), rng=self.rng,
                                       state=self.state)
+        return self.observe(decision, obs, scene, speed)
+
+    def observe(self, decision: Decision, obs: np.ndarray, scene: dict[str, np.ndarray],
+                speed: float) -> int:
+        """Take ``decision`` as the one made in the current state (``obs``, the ragged
+        ``scene`` columns, the ego's ``speed`` [m/s]); returns the action to execute."""
         self._next_state = decision.next_state
         fields = decision_fields(decision)
         fields.update(observation=np.asarray(obs, dtype=np.float32), scene=scene,
                       speed=float(speed), ego_lane=int(ego_lanes(scene)[0]))
         self._pending = fields
         return int(fields["action"])
+
+    @property
+    def pending_action(self) -> int | None:
+        """The action of the decision awaiting its outcome, None when there is none."""
+        return int(self._pending["action"]) if self._pending else None
 
     def outcome(self, reward: float, terminated: bool, truncated: bool, crashed: bool) -> bool:
         """Record the executed action's outcome; returns whether the episode is over."""
@@ -195,6 +205,7 @@ class EpisodeSteps:
                            truncated=truncated, info={"crashed": crashed})
         self.steps.append(fields)
         self.state = self._next_state  # the decision's action was executed
+        self._pending = {}
         return done
 
     def record(self) -> EpisodeRecord:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import os
 import platform
 import signal
 import subprocess
@@ -25,7 +24,7 @@ from typing import Any
 from record.logs import metadata
 from record.logs.logfile import EpisodeRecord, LogError, LogWriter, partial_path
 from record.logs.logread import read_log
-from record.runner.config import RunConfig, Task
+from record.runner.config import BACKENDS, MAX_WORKERS, SIM_CHOICES, RunConfig, Task
 from record.sim.envs import fast_sim_installed, resolve_env
 from scps import numerics
 from scps.costs import describe_terms
@@ -152,8 +151,6 @@ def task_status(task: Task, model_sha256: str) -> str:
 
 
 # ------------------------------------------------------------------------------ workers
-#: the most worker processes run_tasks starts: four per core
-MAX_WORKERS = 4 * (os.cpu_count() or 1)
 
 @lru_cache(maxsize=4)
 def _env_for(env_spec: str) -> Any:
@@ -247,7 +244,6 @@ def _episode_results(jobs: Sequence[tuple[Task, int]], workers: int,
 
 #: environments stepped together by the batch simulator (per process)
 BATCH_ROWS = 64
-SIM_CHOICES = ("auto", "batch", "highway-env")
 
 
 def uses_batch(env_spec: str, sim: str) -> bool:
@@ -349,9 +345,6 @@ def _input_files(config: RunConfig) -> list[Path]:
     """The files a configuration reads: the model, and profile / environment files."""
     named = [Path(config.profile), Path(config.env)]
     return [config.model, *(p for p in named if p.is_file())]
-
-
-BACKENDS = ("local", "ray")
 
 
 def run_tasks(tasks: Sequence[Task], *, workers: int = 1, progress: bool = True,

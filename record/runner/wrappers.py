@@ -32,11 +32,10 @@ import numpy as np
 
 from record.logs.logfile import LogWriter
 from record.runner.config import AUTHORS_BASE_SEED, RunConfig
-from record.runner.rollout import add_outcome, check_custom_names, episode_record, policy_dt_s, state_fields
+from record.runner.rollout import EpisodeSteps, check_custom_names, policy_dt_s
 from record.runner.run import metadata_record
 from record.runner.supervised import SupervisedPolicy
 from record.sim.scenes import env_name, live_scene_columns, scene_from_env
-from scps.costs import custom_term_names
 from scps.errors import FieldError, ScpsError
 from scps.history import EpisodeState
 from scps.scene import SceneBatch
@@ -155,7 +154,6 @@ class LogRecorder(gym.Wrapper[Any, Any, Any, Any]):
         check_agent_env(policy.agent, env)
         check_custom_names(policy.supervisor.profile)
         self.policy = policy
-        self._custom = custom_term_names(policy.supervisor.profile)
         self.episodes = episodes
         self._dt_s = policy_dt_s(env)
         self._config = self._run_config(policy, episodes, base_seed, sample)
@@ -167,10 +165,8 @@ class LogRecorder(gym.Wrapper[Any, Any, Any, Any]):
         self._writer = LogWriter(Path(path), metadata, dt_s=self._dt_s)
         self._writer.__enter__()
         self._written = 0
-        self._steps: list[dict[str, Any]] = []
-        self._seed: int | None = None
+        self._episode: EpisodeSteps | None = None  # the episode being recorded
         self._obs: Any = None
-        self._pending: dict[str, Any] | None = None
         self._closed = False
 
     @staticmethod
@@ -208,38 +204,35 @@ class LogRecorder(gym.Wrapper[Any, Any, Any, Any]):
             raise ScpsError(f"LogRecorder: all {self.episodes} planned episodes of "
                             f"{str(self.path)!r} are recorded")
         obs, info = self.env.reset(seed=seed, options=options)
-        self._seed, self._obs, self._steps, self._pending = int(seed), obs, [], None
+        self._episode = EpisodeSteps.of_policy(self.policy, episode=self._written, seed=int(seed),
+                                               dt_s=self._dt_s)
+        self._obs = obs
         return obs, info
 
     def observe_decision(self, decision: Decision) -> None:
         """Register the decision the next :meth:`step` executes, taken in the current state."""
-        if self._seed is None:
+        if self._episode is None:
             raise ScpsError("LogRecorder: reset(seed=...) before deciding")
         if not isinstance(decision, Decision) or np.ndim(decision.action) != 0:
             raise ScpsError("LogRecorder: observe_decision takes one state's scps.Decision")
-        scene = live_scene_columns(self.env)
-        self._pending = state_fields(self.env, self._obs, scene, decision)
+        self._episode.observe(decision, self._obs, live_scene_columns(self.env),
+                              self.env.unwrapped.vehicle.speed)  # type: ignore[attr-defined]
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Execute ``action`` (it must be the observed decision's) and log the step."""
-        fields = self._pending
-        if fields is None:
+        episode = self._episode
+        pending = None if episode is None else episode.pending_action
+        if episode is None or pending is None:
             raise ScpsError("LogRecorder: no decision for this step; use SupervisedPolicy.act(obs, "
                             "env) or call observe_decision(decision) before step")
-        if int(action) != fields["action"]:
+        if int(action) != pending:
             raise ScpsError(f"LogRecorder: stepped action {action!r} is not the decision's "
-                            f"action {fields['action']}")
+                            f"action {pending}")
         obs, reward, terminated, truncated, info = self.env.step(action)
-        assert self._seed is not None  # a decision exists only after a reset
-        done = add_outcome(fields, episode=self._written, seed=self._seed, step=len(self._steps),
-                           dt_s=self._dt_s, reward=float(reward), terminated=terminated,
-                           truncated=truncated, info=info)
-        self._steps.append(fields)
-        self._obs, self._pending = obs, None
-        if done:
-            self._writer.write_episode(episode_record(self._steps, self.policy.agent.n_actions,
-                                                      self._custom))
-            self._written, self._steps, self._seed = self._written + 1, [], None
+        self._obs = obs
+        if episode.outcome(float(reward), terminated, truncated, info["crashed"]):
+            self._writer.write_episode(episode.record())
+            self._written, self._episode = self._written + 1, None
         return obs, reward, terminated, truncated, info
 
     def close(self) -> None:
