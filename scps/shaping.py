@@ -53,9 +53,10 @@ from typing import Any, Final, TypeAlias
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from scps import settings
 from scps.errors import FieldError, ScpsError
 from scps.pools import thread_pool
+from scps.settings import METHODS as _METHODS
+from scps.settings import ShapingSettings
 
 FloatArray: TypeAlias = NDArray[np.float64]
 BoolArray: TypeAlias = NDArray[np.bool_]
@@ -64,7 +65,7 @@ IndexArray: TypeAlias = NDArray[np.intp]
 
 #: Valid values of ``shape(..., method=...)``.
 #: every shaping method (defined with the settings, :data:`scps.settings.METHODS`)
-METHODS: Final = settings.METHODS
+METHODS: Final = _METHODS
 #: A row of ``probs`` must sum to 1 within this absolute tolerance.
 ROW_SUM_TOL: Final = 1e-6
 #: Costs within this fraction of the state's largest permissible cost count as equal.
@@ -311,8 +312,7 @@ def shape(
         FieldError: (a ``ValueError``) naming the invalid argument and the problem
             (:meth:`scps.settings.ShapingSettings.validate` for the settings).
     """
-    checked = settings.ShapingSettings(method=method, delta=delta, beta=beta,
-                                       filter=filter).validate()
+    checked = ShapingSettings(method=method, delta=delta, beta=beta, filter=filter).validate()
     shaper = _SHAPERS[checked.method]
     kl_budget, temperature, use_filter = checked.delta, checked.beta, checked.filter
     probs_2d, cost_2d, violation_2d, one_state = _validated_arrays(probs, cost, violation)

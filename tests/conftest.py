@@ -3,6 +3,8 @@ seconds."""
 
 from __future__ import annotations
 
+import ast
+import functools
 import json
 import sys
 from pathlib import Path
@@ -17,6 +19,49 @@ settings.register_profile("scps", deadline=None, derandomize=True, print_blob=Tr
 settings.load_profile("scps")
 
 SHORT_ENV = {"duration": 4, "vehicles_count": 8}
+
+# ----------------------------------------------------------------------------- test tiers
+#: the calls of the subprocess module that start a process
+PROCESS_CALLS = frozenset({"run", "Popen", "call", "check_call", "check_output"})
+
+
+@functools.cache
+def _module_functions(path: Path) -> dict[str, ast.FunctionDef]:
+    """Module-level function name -> its definition, of one test file."""
+    tree = ast.parse(path.read_text())
+    return {node.name: node for node in tree.body if isinstance(node, ast.FunctionDef)}
+
+
+def starts_a_process(name: str, functions: dict[str, ast.FunctionDef]) -> bool:
+    """Whether module-level function ``name`` calls ``subprocess.<PROCESS_CALLS>``, itself or
+    through the module's other functions it calls or takes as fixtures."""
+    seen: set[str] = set()
+    todo = [name]
+    while todo:
+        node = functions.get(todo.pop())
+        if node is None or node.name in seen:
+            continue
+        seen.add(node.name)
+        todo += [a.arg for a in node.args.args]  # fixtures defined in the same module
+        for call in (n for n in ast.walk(node) if isinstance(n, ast.Call)):
+            target = call.func
+            if isinstance(target, ast.Attribute) and isinstance(target.value, ast.Name) \
+                    and target.value.id == "subprocess" and target.attr in PROCESS_CALLS:
+                return True
+            if isinstance(target, ast.Name):
+                todo.append(target.id)
+    return False
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark ``slow`` every test that starts a process (the end-to-end tests of the ``scps``
+    command, scripts, servers, wheels): ``python -m pytest -m "not slow"`` is the quick loop."""
+    for item in items:
+        function = getattr(item, "function", None)
+        if function is None or item.get_closest_marker("slow"):
+            continue
+        if starts_a_process(function.__name__, _module_functions(Path(item.path))):
+            item.add_marker(pytest.mark.slow)
 
 
 def pytest_configure(config: pytest.Config) -> None:
