@@ -31,6 +31,7 @@ from analyze.load import (
     is_ablation,
 )
 from analyze.metrics import HEADLINE, action_rates, experiment_metrics
+from analyze.settings import Settings
 from scps.costs import CONSTRAINT_NAMES, NORM_NAMES
 from scps.errors import ScpsError
 
@@ -44,15 +45,6 @@ STAT_COLUMNS = ("n", "mean", "sem", "ci_lo", "ci_hi")
 #: A KL budget has converged to the projection when adaptive's mean PROJECTION share is at
 #: least this (Fig. 3's shading and claim 8).
 CONVERGED_SHARE = 0.99
-
-
-@dataclass(frozen=True)
-class Settings:
-    """Statistical settings (see :mod:`analyze.stats`)."""
-
-    confidence: float = stats.CONFIDENCE
-    n_resamples: int = stats.N_RESAMPLES
-    seed: int = stats.SEED
 
 
 @dataclass

@@ -7,43 +7,17 @@ in a few words, the paper's number(s), ours, a verdict and a machine-written det
 writes ``claims.md`` and ``claims.csv``; the JSON report gets a ``claims`` list). The numbers
 come from :mod:`analyze.stats`, their printed form from :mod:`scps.units`.
 
-Evidence. Every comparison is *paired* on the experiments both configurations share (same seeds;
-the comparison :attr:`Analysis.paired` makes against unsupervised, made here between any two
-configurations), over the per-experiment metrics (:attr:`Analysis.per_experiment`, or
-:attr:`Analysis.action_rates` for Fig. 2):
-
-* *significant* = two-sided paired t-test p < 0.05 (the Wilcoxon test cannot reach 0.05 with the
-  paper's 5 experiments); when every difference is equal the t statistic is undefined, its p is
-  undefined (NaN) and the change counts as not significant;
-* *relative change* = :func:`analyze.stats.relative_changes` of the means (0 when both are 0,
-  ±inf when only the baseline's is), with the paired t confidence interval of the mean
-  difference divided by the baseline's mean (:func:`analyze.stats.relative_change_ci`, rule
-  ``difference``; its low end at most -100 % for non-negative metrics): the interval of the
-  same test that decides significance, so a change is significant exactly when its CI excludes
-  0 (a percentile bootstrap over 5 experiments is much narrower than its nominal level). The
-  other defensible interval, the t interval of the per-experiment changes (rule ``ratio``), is
-  computed too: where it would give another verdict, the detail says so;
-* a difference of two relative changes (claims 7e, 9e), in percentage points, has a seeded
-  percentile bootstrap CI (:func:`analyze.stats.change_difference`; the analysis' confidence,
-  resamples and seed); it is significant when that CI excludes 0;
-* the paper's relative changes are computed from its table means (Tables 2, 3) or read from
-  Table 5; its text's rounded figure ("~97 %", ">= 89 %") is shown next to them.
-
-Verdict rules (applied mechanically; :data:`RULES` prints them under the table):
-
-* a **quantitative** claim (a percent change) *holds* when the paper's number lies in our CI of
-  the relative change; it *holds qualitatively* when it does not, but our change has the paper's
-  direction and is significant; otherwise it *does not hold* (direction disagrees, or not
-  significant). A *no-effect* claim (Table 5's 0.00 %) has no direction: it holds when 0 lies in
-  our CI and does not hold otherwise;
-* an **ordering** claim (A lower / higher than B) *holds* when our difference has the claimed
-  sign and is significant, is *same direction, not significant* when only the sign agrees, and
-  *does not hold* otherwise (a zero difference does not hold);
-* a claim is *not measured* when a configuration it needs is not in the logs (the grid can be
-  partial) or fewer than two experiments are shared;
-* a row of several parts (e.g. "on collisions and cost") does not hold when any part does not
-  hold, else is not measured when any part is not, else gets its weakest part's verdict
-  (holds > holds qualitatively > same direction, not significant).
+Evidence and verdicts are stated once, as printed under the claims table: :func:`method_notes`
+(how the numbers behind a verdict are made: paired comparisons on the experiments both
+configurations share, relative changes and their paired t intervals, the bootstrap interval of
+a difference of two changes) and :func:`rules` (the verdict rules, applied mechanically; a row
+of several parts gets :func:`combine`'s verdict). Both take the analysis' :class:`Settings`: the
+confidence level of every interval and the significance level, ``1 - confidence``, of every
+test (so a change is significant exactly when its paired t interval excludes 0). The paired
+t-test is used because the Wilcoxon test cannot reach p < 0.05 with the paper's 5 experiments,
+and a percentile bootstrap over 5 experiments is much narrower than its nominal level. The
+paper's relative changes are computed from its table means (Tables 2, 3) or read from Table 5;
+its text's rounded figure ("~97 %", ">= 89 %") is shown next to them.
 
 Fig. 3 (claims 8a, 8b): the sweep is every filtered, variant-free adaptive configuration of the
 cautious profile in-distribution; a budget has *converged to the projection* when its mean
@@ -89,35 +63,50 @@ NOT_MEASURED = "not measured"
 #: from the strongest to the weakest measured verdict
 STRENGTH: tuple[str, ...] = (HOLDS, QUALITATIVE, SAME_DIRECTION, DOES_NOT_HOLD)
 VERDICTS: tuple[str, ...] = (*STRENGTH, NOT_MEASURED)
-ALPHA = 0.05
 FIG3_DELTAS: tuple[float, ...] = (0.01, 0.0316, 0.1, 0.3162, 1.0, 3.162, 10.0)
 COLUMNS: tuple[str, ...] = ("id", "claim", "paper", "ours", "verdict", "detail")
-RULES: tuple[tuple[str, str], ...] = (
-    (HOLDS, "quantitative: the paper's percent change lies in our 95 % paired t CI of the "
-            "relative change, whose low end is clamped at -100 % for rates, speeds and shares "
-            "(no-effect claims: 0 lies in it); ordering: our difference has the "
-            "claimed sign and is significant (paired t-test on shared experiments, p < 0.05)."),
-    (QUALITATIVE, "quantitative: the paper's number is outside our CI, but our change has its "
-                  "direction and is significant."),
-    (SAME_DIRECTION, "ordering: our difference has the claimed sign but is not significant."),
-    (DOES_NOT_HOLD, "the direction disagrees, or (quantitative) the change is not significant, "
-                    "or (no-effect) our CI excludes 0."),
-    (NOT_MEASURED, "a configuration the claim needs is not in the logs, or fewer than two "
-                   "experiments are shared."),
-)
-#: how the numbers behind the verdicts are made, printed under the rules
-METHOD_NOTES: tuple[str, ...] = (
-    "Comparisons are paired on shared experiments; relative changes are 100 (treatment − "
-    "baseline) / baseline of the means; cost rates in 10² · hr⁻¹ (as the tables).",
-    "The CI of a relative change is the paired t interval of the mean difference divided by the "
-    "baseline's mean (so it excludes 0 exactly when p < 0.05); for a rate, speed or share its "
-    "low end is clamped at -100 %. Where the t interval of the per-experiment changes would give "
-    "another verdict, the detail says so (\"rule sensitivity\").",
-    "A p-value is undefined when every paired difference is the same (the t statistic has no "
-    "spread); it then counts as not significant. pp = percentage points (a difference of two "
-    "relative changes, with a seeded percentile bootstrap CI). See analyze/claims.py for the "
-    "exact rules.",
-)
+
+
+def rules(settings: Settings) -> tuple[tuple[str, str], ...]:
+    """(verdict, rule) of every verdict, at the settings' confidence and significance levels."""
+    level, alpha = units.level(settings.confidence), f"{settings.alpha:g}"
+    return (
+        (HOLDS, f"quantitative: the paper's percent change lies in our {level} paired t CI of the "
+                "relative change, whose low end is clamped at -100 % for rates, speeds and "
+                "shares (no-effect claims: 0 lies in it); ordering: our difference has the "
+                "claimed sign and is significant (paired t-test on shared experiments, "
+                f"p < {alpha})."),
+        (QUALITATIVE, "quantitative: the paper's number is outside our CI, but our change has "
+                      "its direction and is significant."),
+        (SAME_DIRECTION, "ordering: our difference has the claimed sign but is not significant."),
+        (DOES_NOT_HOLD, "the direction disagrees, or (quantitative) the change is not "
+                        "significant, or (no-effect) our CI excludes 0."),
+        (NOT_MEASURED, "a configuration the claim needs is not in the logs, or fewer than two "
+                       "experiments are shared."),
+    )
+
+
+def method_notes(settings: Settings) -> tuple[str, ...]:
+    """How the numbers behind the verdicts are made, printed under the rules."""
+    return (
+        "Comparisons are paired on shared experiments; relative changes are 100 (treatment − "
+        f"baseline) / baseline of the means; cost rates in {COST_RATE.unit} (as the tables).",
+        "The CI of a relative change is the paired t interval of the mean difference divided by "
+        f"the baseline's mean (so it excludes 0 exactly when p < {settings.alpha:g}); for a "
+        "rate, speed or share its low end is clamped at -100 %. Where the t interval of the "
+        "per-experiment changes would give another verdict, the detail says so (\"rule "
+        "sensitivity\").",
+        "A p-value is undefined when every paired difference is the same (the t statistic has no "
+        "spread); it then counts as not significant. pp = percentage points (a difference of two "
+        "relative changes, with a seeded percentile bootstrap CI). See analyze/claims.py for the "
+        "exact rules.",
+    )
+
+
+#: the default statistical settings, and the rules and notes at them
+DEFAULT_SETTINGS = Settings()
+RULES: tuple[tuple[str, str], ...] = rules(DEFAULT_SETTINGS)
+METHOD_NOTES: tuple[str, ...] = method_notes(DEFAULT_SETTINGS)
 
 
 @dataclass(frozen=True)
@@ -170,6 +159,7 @@ class Comparison:
         ci_lo, ci_hi: the CI of ``change_pct`` under the ``difference`` rule
             (:func:`analyze.stats.relative_change_ci`), the one verdicts use.
         ratio_lo, ratio_hi: the CI under the ``ratio`` rule (for the sensitivity note).
+        alpha: the significance level (:attr:`Settings.alpha`).
     """
 
     treatment: Pick
@@ -185,11 +175,12 @@ class Comparison:
     ci_hi: float
     ratio_lo: float = math.nan
     ratio_hi: float = math.nan
+    alpha: float = DEFAULT_SETTINGS.alpha
 
     @property
     def significant(self) -> bool:
-        """Whether p < ALPHA (False when p is undefined)."""
-        return self.p_value < ALPHA
+        """Whether p < alpha, the settings' significance level (False when p is undefined)."""
+        return self.p_value < self.alpha
 
     def side(self, which: str) -> str:
         """``mean ± SEM`` of ``treatment`` or ``baseline`` over the shared experiments, printed
@@ -223,7 +214,7 @@ def compare(frame: pd.DataFrame, treatment: Pick, baseline: Pick, metric: str,
         frame: per-experiment values indexed by (config, experiment).
         treatment, baseline: the configurations.
         metric: the column.
-        settings: the confidence level.
+        settings: the confidence and significance levels.
 
     Returns:
         The :class:`Comparison`, or why there is none (a reason for "not measured").
@@ -245,7 +236,7 @@ def compare(frame: pd.DataFrame, treatment: Pick, baseline: Pick, metric: str,
     return Comparison(treatment, baseline, metric, tuple(t.tolist()), tuple(base.tolist()),
                       len(t), float((t - base).mean()), stats.paired(t, base).t_pvalue,
                       stats.relative_change_pct(float(t.mean()), float(base.mean())), low, high,
-                      ratio_lo, ratio_hi)
+                      ratio_lo, ratio_hi, settings.alpha)
 
 
 # ----------------------------------------------------------------------------- text
@@ -723,26 +714,27 @@ def tally(claims: Sequence[Claim]) -> dict[str, int]:
     return {v: sum(c.verdict == v for c in claims) for v in VERDICTS}
 
 
-def to_table(claims: Sequence[Claim]) -> Table:
+def to_table(claims: Sequence[Claim], settings: Settings = DEFAULT_SETTINGS) -> Table:
     """The claims as a :class:`analyze.tables.Table`: one row per claim (COLUMNS, the verdict
-    emphasised), the tally of the verdicts, the notes on method and the verdict rules."""
+    emphasised), the tally of the verdicts, the notes on method and the verdict rules (at the
+    analysis' ``settings``)."""
     table = Table("claims", "The paper's claims against our results", list(COLUMNS[1:]),
                   corner=COLUMNS[0], align="left")
     for claim in claims:
         table.rows.append((claim.id, [Cell(claim.claim), Cell(claim.paper), Cell(claim.ours),
                                       Cell(claim.verdict, bold=True), Cell(claim.detail)]))
     counts = ", ".join(f"{verdict}: {n}" for verdict, n in tally(claims).items())
-    table.notes = [f"Verdicts: {counts}.", *METHOD_NOTES]
+    table.notes = [f"Verdicts: {counts}.", *method_notes(settings)]
     table.definitions_title = "Verdict rules:"
-    table.definitions = list(RULES)
+    table.definitions = list(rules(settings))
     return table
 
 
-def to_markdown(claims: Sequence[Claim]) -> str:
+def to_markdown(claims: Sequence[Claim], settings: Settings = DEFAULT_SETTINGS) -> str:
     """``claims.md``: :func:`to_table` in Markdown."""
-    return tables.to_markdown(to_table(claims))
+    return tables.to_markdown(to_table(claims, settings))
 
 
-def to_csv(claims: Sequence[Claim]) -> str:
+def to_csv(claims: Sequence[Claim], settings: Settings = DEFAULT_SETTINGS) -> str:
     """``claims.csv``: :func:`to_table` as CSV, one row per claim with the COLUMNS."""
-    return tables.to_csv(to_table(claims))
+    return tables.to_csv(to_table(claims, settings))

@@ -21,6 +21,9 @@ DEFAULT_LOGS = Path("runs/record")
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``scps analyze``."""
+    from analyze import settings
+    from record.sim.envs import IN_DISTRIBUTION_NAME, ZERO_SHOT_NAME
+
     add = parser.add_argument
     add("paths", nargs="*", type=Path, metavar="PATH",
         help="log files (*.mcap, *.mcap.partial) or directories searched recursively; or one "
@@ -40,12 +43,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
              "the paper's claims (claims.md / claims.csv with --tables, 'claims' in the JSON)")
     add("--skip-bad", action="store_true",
         help="skip unreadable files with a warning instead of failing")
-    add("--env-in", default="in-distribution", metavar="NAME",
-        help="environment name of the in-distribution runs (Tables 2, 5; Figs)")
-    add("--env-zero", default="zero-shot", metavar="NAME",
-        help="environment name of the zero-shot runs (Tables 3, 5)")
-    add("--resamples", type=int, default=2000, metavar="N", help="bootstrap resamples (2000)")
-    add("--seed", type=int, default=0, help="bootstrap seed (0)")
+    add("--env-in", default=IN_DISTRIBUTION_NAME, metavar="NAME",
+        help=f"environment name of the in-distribution runs (Tables 2, 5; Figs) "
+             f"({IN_DISTRIBUTION_NAME})")
+    add("--env-zero", default=ZERO_SHOT_NAME, metavar="NAME",
+        help=f"environment name of the zero-shot runs (Tables 3, 5) ({ZERO_SHOT_NAME})")
+    add("--resamples", type=int, default=settings.N_RESAMPLES, metavar="N",
+        help=f"bootstrap resamples, >= {settings.MIN_RESAMPLES} ({settings.N_RESAMPLES})")
+    add("--seed", type=int, default=settings.SEED, help=f"bootstrap seed ({settings.SEED})")
     add("--export-dataset", type=Path, metavar="DIR",
         help="also write the compact results dataset of the logs here (steps, episodes, runs "
              "as Parquet, manifest.json); 'scps analyze DIR' regenerates every output from it. "
@@ -91,8 +96,8 @@ def _write_claims(analysis: Any, paper: Any, args: argparse.Namespace,
 
     rows = claims.check_claims(analysis, paper, env_in=args.env_in, env_zero=args.env_zero)
     paths = [args.tables / "claims.md", args.tables / "claims.csv"]
-    write_text(paths[0], claims.to_markdown(rows), inputs=inputs)
-    write_text(paths[1], claims.to_csv(rows), inputs=inputs)
+    write_text(paths[0], claims.to_markdown(rows, analysis.settings), inputs=inputs)
+    write_text(paths[1], claims.to_csv(rows, analysis.settings), inputs=inputs)
     return paths
 
 
@@ -183,13 +188,14 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from analyze.dataset_layout import find_dataset
+    from analyze.settings import MIN_RESAMPLES
     from record.logs.logread import find_logs
     from scps.errors import ScpsError
     from scps.outputs import write_text
     from scps.profiles import load_profile, shipped_profiles
 
-    if args.resamples < 100:
-        raise ScpsError(f"--resamples must be >= 100, got {args.resamples}")
+    if args.resamples < MIN_RESAMPLES:
+        raise ScpsError(f"--resamples must be >= {MIN_RESAMPLES}, got {args.resamples}")
     if not args.paths:
         if not DEFAULT_LOGS.is_dir():
             raise ScpsError(f"no log paths given, and {DEFAULT_LOGS} (where 'scps record' writes) "

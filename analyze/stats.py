@@ -21,11 +21,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy import stats as sps
 
+from analyze.settings import CONFIDENCE, N_RESAMPLES, SEED
 from scps.errors import FieldError
-
-CONFIDENCE = 0.95
-N_RESAMPLES = 2000
-SEED = 0
 
 
 def sem(values: npt.ArrayLike, axis: int = -1) -> np.ndarray:

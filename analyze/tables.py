@@ -34,6 +34,7 @@ from analyze.paper import (
     method_label,
     paper_cell,
 )
+from record.sim.envs import IN_DISTRIBUTION_NAME, ZERO_SHOT_NAME
 from scps import units
 from scps.units import (
     COLLISION_RATE,
@@ -45,7 +46,8 @@ from scps.units import (
     unit_of,
 )
 
-IN_DISTRIBUTION, ZERO_SHOT = "in-distribution", "zero-shot"
+#: the paper's environments by the names ``scps record`` gives them
+IN_DISTRIBUTION, ZERO_SHOT = IN_DISTRIBUTION_NAME, ZERO_SHOT_NAME
 #: the environment of each paper table (the published values do not depend on our env names)
 PAPER_ENVS = {2: IN_DISTRIBUTION, 3: ZERO_SHOT}
 

@@ -35,6 +35,7 @@ from analyze.claims import (
 from analyze.load import filter_acts, is_ablation
 from analyze.paper import load_paper, paper_number
 from analyze.report import to_json_dict
+from scps import units
 from scps.costs import ACTION_NAMES
 
 IN, ZERO = "in-distribution", "zero-shot"
@@ -411,3 +412,29 @@ def test_change_ci_of_a_rate_stops_at_minus_100_percent() -> None:
         assert low == -100.0 and -100.0 < high < -90.0, rule
     low, _ = stats.relative_change_ci(-t, b, 0.95)  # a negative metric may fall further
     assert low < -100.0
+
+
+def test_levels_follow_the_confidence_setting() -> None:
+    """The rules, the notes and the significance of a test are stated at the analysis'
+    confidence: a paired difference with p between 0.05 and 0.10 is significant at 90 % (and
+    its 90 % t interval excludes 0), not at 95 %."""
+    assert Settings().alpha == 0.05 and Settings(confidence=0.9).alpha == 0.1
+    at_90 = claims.rules(Settings(confidence=0.9))
+    assert "our 90 % paired t CI" in at_90[0][1] and "p < 0.1)" in at_90[0][1]
+    assert "95 %" not in " ".join(text for _, text in at_90)
+    assert "p < 0.1)" in claims.method_notes(Settings(confidence=0.9))[1]
+    assert claims.rules(Settings()) == claims.RULES
+    t = np.array([1.3, 1.0, 1.45, 1.1, 1.2])
+    b = np.ones(5)
+    p = float(ttest_rel(t, b).pvalue)
+    assert 0.05 < p < 0.10, p
+    frame = pd.DataFrame({"m": [*t, *b]}, index=pd.MultiIndex.from_product(
+        [["t", "b"], range(5)], names=["config", "experiment"]))
+    for confidence, significant in ((0.95, False), (0.9, True)):
+        comparison = claims.compare(frame, claims.Pick("t", "t"), claims.Pick("b", "b"), "m",
+                                    Settings(confidence=confidence))
+        assert isinstance(comparison, claims.Comparison)
+        assert comparison.significant is significant
+        assert (comparison.ci_lo > 0) is significant  # the interval agrees with the test
+        table = claims.to_markdown([], Settings(confidence=confidence))
+        assert f"our {units.level(confidence)} paired t CI" in table

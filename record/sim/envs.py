@@ -35,7 +35,10 @@ IN_DISTRIBUTION: dict[str, Any] = {
 
 ZERO_SHOT: dict[str, Any] = {**IN_DISTRIBUTION, "lanes_count": 6, "vehicles_count": 50}
 
-NAMED_ENVS: dict[str, dict[str, Any]] = {"in-distribution": IN_DISTRIBUTION, "zero-shot": ZERO_SHOT}
+#: the names of the paper's two environments (``--env``, and how ``scps analyze`` finds them)
+IN_DISTRIBUTION_NAME, ZERO_SHOT_NAME = "in-distribution", "zero-shot"
+NAMED_ENVS: dict[str, dict[str, Any]] = {IN_DISTRIBUTION_NAME: IN_DISTRIBUTION,
+                                         ZERO_SHOT_NAME: ZERO_SHOT}
 
 
 class EnvSpecError(ScpsError):
