@@ -1,33 +1,10 @@
 """Per-experiment metrics: one row per (configuration, experiment) of a steps frame.
 
-Every metric is computed from the step rows of :mod:`analyze.load` with vectorised group sums;
-the simulated time is ``hours = sum(dt_s) / 3600`` over the group's steps (exactly
-``steps * dt / 3600`` for a whole-second policy period). Metric columns:
-
-==================================  =========================================================
-``steps``, ``episodes``, ``hours``  finished steps, episodes (``is_last`` steps), hours
-``collisions``                      episodes ending with ``crashed``
-``collision_rate_per_hour``         collisions / hours
-``cost``                            sum of the executed action's weighted norm cost
-``cost_rate_per_hour``              cost / hours (the paper's tables print it / 100)
-``speed_mps``                       mean speed over steps [m/s]
-``episode_length_steps``/``_s``     mean episode length [steps] / [s]
-``success_rate``                    fraction of episodes not crashed
-``return_mean``                     mean episode return
-``violation_rate_<Rule>``           fraction of steps whose executed action violates the
-                                    constraint or norm (NaN when it was not evaluated)
-``violation_rate_any_constraint``   fraction of steps with a weighted violation > 0
-``violations_per_hour_<Norm>``      norm violations of the executed action per hour
-                                    (custom terms of a profile get both columns by name,
-                                    NaN for runs without them)
-``lane_occupancy_<k>``              fraction of steps with the ego in lane k (0 = leftmost)
-``ttc_below_<x>s``                  fraction of steps with ``ttc_front`` < x s (1, 2, 3)
-``branch_share_<BRANCH>``           fraction of steps in each shaping branch
-``projection_share``                PROJECTION / (PROJECTION + SOLVED) steps: how often the
-                                    adaptive method's KL budget covered the projection (NaN
-                                    when no step reached either branch)
-``kl_mean``                         mean KL(final || filtered) [nats] over finite values
-==================================  =========================================================
+Every metric is computed from the step rows of :mod:`analyze.load` with vectorised group sums
+of per-step terms (:func:`_step_terms`); the metrics themselves, their names, units, definitions
+and computations from those sums, are the registry :data:`scps.metrics.METRICS`, in column
+order. The simulated time is ``hours = sum(dt_s) / 3600`` over the group's steps (exactly
+``steps * dt / 3600`` for a whole-second policy period).
 """
 
 from __future__ import annotations
@@ -40,6 +17,7 @@ import pandas as pd
 from analyze.load import RULE_NAMES, custom_terms_in
 from record.logs.schema import BRANCH_NAMES
 from scps.costs import ACTION_NAMES, NORM_NAMES
+from scps.metrics import Totals, compute
 
 GROUP: tuple[str, ...] = ("config", "experiment")
 TTC_THRESHOLDS_S: tuple[float, ...] = (1.0, 2.0, 3.0)
@@ -100,34 +78,13 @@ def experiment_metrics(steps: pd.DataFrame, by: Sequence[str] = GROUP) -> pd.Dat
     terms = pd.DataFrame(_step_terms(steps, lanes), index=steps.index)
     keys = [steps[name] for name in by]
     grouped = terms.groupby(keys, observed=True, sort=True)
-    sums, counts = grouped.sum(min_count=1), grouped.count()
-    hours, n, episodes = sums["seconds"] / 3600.0, sums["steps"], sums["episodes"]
-    out = pd.DataFrame({
-        "steps": n.astype(np.int64), "episodes": episodes.astype(np.int64), "hours": hours,
-        "collisions": sums["collisions"].astype(np.int64),
-        "collision_rate_per_hour": sums["collisions"] / hours,
-        "cost": sums["cost"], "cost_rate_per_hour": sums["cost"] / hours,
-        "speed_mps": sums["speed_sum"] / n,
-        "episode_length_steps": n / episodes,
-        "episode_length_s": sums["seconds"] / episodes,
-        "success_rate": 1.0 - sums["collisions"] / episodes,
-        "return_mean": sums["return_sum"] / episodes,
-    })
+    totals = Totals(sums=grouped.sum(min_count=1), counts=grouped.count())
     custom = custom_terms_in(steps)
-    for name in (*RULE_NAMES, *custom):
-        out[f"violation_rate_{name}"] = sums[f"rule_{name}"] / counts[f"rule_{name}"]
-    out["violation_rate_any_constraint"] = sums["any_constraint"] / counts["any_constraint"]
-    for name in (*NORM_NAMES, *custom):
-        out[f"violations_per_hour_{name}"] = sums[f"rule_{name}"] / hours
-    for k in range(lanes):
-        out[f"lane_occupancy_{k}"] = sums[f"lane_{k}"] / n
-    for threshold in TTC_THRESHOLDS_S:
-        out[f"ttc_below_{threshold:g}s"] = sums[f"ttc_{threshold:g}"] / n
-    for name in BRANCH_NAMES:
-        out[f"branch_share_{name}"] = sums[f"branch_{name}"] / n
-    adaptive = sums["adaptive_steps"]
-    out["projection_share"] = (sums["projection_steps"] / adaptive).where(adaptive > 0)
-    out["kl_mean"] = sums["kl"] / counts["kl"]
+    family_keys = {"rules": (*RULE_NAMES, *custom), "norms": (*NORM_NAMES, *custom),
+            "lanes": tuple(str(k) for k in range(lanes)),
+            "ttc": tuple(f"{threshold:g}" for threshold in TTC_THRESHOLDS_S),
+            "branches": BRANCH_NAMES}
+    out = pd.DataFrame(compute(totals, family_keys))
     out.index.names = list(by)
     return out
 

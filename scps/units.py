@@ -1,8 +1,9 @@
 """Metric labels, units and number formatting: the one source of every printed number's form.
 
 ``scps record``'s summary, the analysis tables, the claims, the figures, ``metrics.csv`` and the
-JSON report all take a metric's name, unit and display scale from here, and format numbers with
-the functions below, so that one quantity reads the same everywhere.
+JSON report all take a metric's name, unit and display scale from here (derived from the metric
+registry, :mod:`scps.metrics`), and format numbers with the functions below, so that one
+quantity reads the same everywhere.
 
 Stored values (metric columns, ``metrics.csv``, the JSON report) are in the unit their name
 states: ``*_per_hour`` per hour of simulated driving, ``*_mps`` metres per second, ``*_s``
@@ -15,6 +16,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+from scps.metrics import BY_NAME, find
 
 MISSING = "—"
 #: a quantity that is undefined or not measured prints as MISSING; +inf / -inf as these
@@ -53,48 +56,32 @@ class Quantity:
         return value * self.scale
 
 
-COLLISION_RATE = Quantity("collision_rate_per_hour", "Collision Rate", "collisions", "hr⁻¹",
-                          definition="episodes ending in a collision per hour of driving")
-COST_RATE = Quantity("cost_rate_per_hour", "Cost Rate", "cost", "10² · hr⁻¹", 0.01,
-                     definition="weighted norm violations of the executed actions per hour, "
-                                "printed in units of 100 per hour (stored per hour)")
-SPEED = Quantity("speed_mps", "Speed", "speed", "m/s", definition="mean ego speed over steps")
-SUCCESS_RATE = Quantity("success_rate", "Success Rate", "success", "",
-                        definition="share of episodes that did not end in a collision (an "
-                                   "episode cut off by the time limit counts as a success)")
-#: the quantities printed by name, by metric column
-QUANTITIES: dict[str, Quantity] = {q.metric: q for q in (COLLISION_RATE, COST_RATE, SPEED,
-                                                         SUCCESS_RATE)}
+def _printed(name: str) -> Quantity:
+    """The printed form of a metric of the registry (:data:`scps.metrics.BY_NAME`)."""
+    metric = BY_NAME[name]
+    return Quantity(metric.name, metric.label, metric.short, metric.shown_unit, metric.scale,
+                    metric.definition)
 
-#: stored units of metric columns (``analyze.metrics``), exact names then name prefixes
-_UNITS = {
-    "steps": "steps", "episodes": "episodes", "hours": "h", "collisions": "episodes",
-    "collision_rate_per_hour": "1/h (collisions per hour)",
-    "cost": "weighted norm violations",
-    "cost_rate_per_hour": "1/h (weighted norm violations per hour; tables print it x 0.01)",
-    "speed_mps": "m/s", "episode_length_steps": "steps", "episode_length_s": "s",
-    "success_rate": "fraction of episodes", "return_mean": "reward per episode",
-    "violation_rate_any_constraint": "fraction of steps",
-    "projection_share": "fraction of PROJECTION + SOLVED steps", "kl_mean": "nats",
-}
-_UNIT_PREFIXES = (("violation_rate_", "fraction of steps"),
-                  ("violations_per_hour_", "1/h (violations per hour)"),
-                  ("lane_occupancy_", "fraction of steps"), ("ttc_below_", "fraction of steps"),
-                  ("branch_share_", "fraction of steps"))
+
+COLLISION_RATE = _printed("collision_rate_per_hour")
+COST_RATE = _printed("cost_rate_per_hour")
+SPEED = _printed("speed_mps")
+SUCCESS_RATE = _printed("success_rate")
+#: the quantities printed by name (every registry metric with a label), by metric column
+QUANTITIES: dict[str, Quantity] = {name: _printed(name) for name, metric in BY_NAME.items()
+                                   if metric.label}
 
 
 def unit_of(metric: str) -> str:
     """The stored unit of a metric column, in words (``metrics.csv``, the JSON ``units``).
 
     Raises:
-        KeyError: a column this module does not know (add it here with its unit).
+        KeyError: a column the registry does not know (add it to :data:`scps.metrics.METRICS`).
     """
-    if metric in _UNITS:
-        return _UNITS[metric]
-    for prefix, unit in _UNIT_PREFIXES:
-        if metric.startswith(prefix):
-            return unit
-    raise KeyError(f"no unit known for the metric {metric!r} (scps.units)")
+    entry = find(metric)
+    if entry is None:
+        raise KeyError(f"no unit known for the metric {metric!r} (scps.metrics)")
+    return entry.unit
 
 
 def quantity(metric: str) -> Quantity:
