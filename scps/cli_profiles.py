@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from scps.profiles import Profile
+from scps.profiles import THRESHOLDS, Profile, Threshold
 
 HELP = "list shipped behaviour profiles, or validate one with 'scps profiles check FILE'"
 
@@ -18,14 +18,26 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", nargs="?", help="profile TOML file (with check)")
 
 
+#: the listed thresholds: the numbers, then the lane preference (scps.profiles.THRESHOLDS)
+COLUMNS = sorted(THRESHOLDS, key=lambda t: t.kind != "number")
+
+
+def _width(threshold: Threshold) -> int:
+    return max(len(threshold.column), 6)
+
+
+def _cell(threshold: Threshold, value: object) -> str:
+    text = f"{value:.1f}" if threshold.kind == "number" else str(value)
+    return f"{text:>{_width(threshold)}}"
+
+
 def _row(p: Profile) -> str:
-    return (f"{p.name:<12} {p.speed_limit_mps:>9.1f} {p.following_distance_m:>11.1f} "
-            f"{p.min_ttc_s:>9.1f} {p.collision_ttc_s:>10.1f} {p.lane_preference:>6}  "
-            f"{p.description}")
+    cells = " ".join(_cell(t, getattr(p, t.name)) for t in COLUMNS)
+    return f"{p.name:<12} {cells}  {p.description}"
 
 
-HEADER = (f"{'profile':<12} {'speed m/s':>9} {'follow m':>11} {'min TTC s':>9} "
-          f"{'hard TTC s':>10} {'lanes':>6}  description")
+HEADER = (f"{'profile':<12} " + " ".join(f"{t.column:>{_width(t)}}" for t in COLUMNS)
+          + "  description")
 
 
 def run(args: argparse.Namespace) -> int:

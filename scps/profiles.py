@@ -58,7 +58,7 @@ from typing import Any, Literal
 from scps.costs import CONSTRAINT_NAMES, NORM_NAMES, profile_terms
 from scps.errors import ScpsError
 from scps.resources import shipped_path
-from scps.terms import CustomTerm
+from scps.terms import BUILTIN_TERMS, CustomTerm
 
 #: where the shipped profiles live
 PROFILES_DIR = shipped_path("scps", "data", "profiles")
@@ -150,20 +150,60 @@ def _weights_schema(attr: str, names: tuple[str, ...]) -> Schema:
     return {name: _Leaf(attr, "number", bound=">=0", item=name) for name in names}
 
 
+@dataclass(frozen=True)
+class Threshold:
+    """One threshold of the built-in terms: a :class:`Profile` field, the TOML key of the same
+    name in its table, and the keyword parameter of the built-ins that use it.
+
+    Attributes:
+        name: field, key and parameter name (its unit in the name).
+        table: ``norms`` or ``constraints``.
+        kind: ``number`` or ``preference`` (one of LANE_PREFERENCES).
+        bound: ``>=0`` or ``>0`` for a number.
+        required: the TOML file must give it (else the Profile field's default).
+        column: its column header in ``scps profiles``.
+    """
+
+    name: str
+    table: str
+    kind: Kind
+    bound: Bound
+    required: bool
+    column: str
+
+    def users(self) -> tuple[str, ...]:
+        """The built-in terms it is a parameter of, in registration order."""
+        return tuple(term.name for term in BUILTIN_TERMS.values() if self.name in term.params)
+
+
+#: every threshold, in TOML order: the one table the schema, ``scps profiles`` and the checks
+#: of the Profile fields and of the built-in terms' parameters (tests/test_profiles.py) use
+THRESHOLDS: tuple[Threshold, ...] = (
+    Threshold("speed_limit_mps", "norms", "number", ">=0", True, "speed m/s"),
+    Threshold("following_distance_m", "norms", "number", ">=0", True, "follow m"),
+    Threshold("min_ttc_s", "norms", "number", ">0", True, "min TTC s"),
+    Threshold("lane_preference", "norms", "preference", "", True, "lanes"),
+    Threshold("collision_ttc_s", "constraints", "number", ">0", False, "hard TTC s"),
+)
+
+
+def _thresholds_schema(table: str) -> Schema:
+    """The threshold keys of one TOML table."""
+    return {t.name: _Leaf(t.name, t.kind, t.required, t.bound) for t in THRESHOLDS
+            if t.table == table}
+
+
 #: the TOML layout: tables are dicts, keys are _Leaf
 SCHEMA: Schema = {
     "name": _Leaf("name", "str", required=True),
     "description": _Leaf("description", "str"),
     "norms": {
-        "speed_limit_mps": _Leaf("speed_limit_mps", "number", True, ">=0"),
-        "following_distance_m": _Leaf("following_distance_m", "number", True, ">=0"),
-        "min_ttc_s": _Leaf("min_ttc_s", "number", True, ">0"),
-        "lane_preference": _Leaf("lane_preference", "preference", True),
+        **_thresholds_schema("norms"),
         "weights": _weights_schema("norm_weights", NORM_NAMES),
         "custom": _Custom("custom_norms"),
     },
     "constraints": {
-        "collision_ttc_s": _Leaf("collision_ttc_s", "number", bound=">0"),
+        **_thresholds_schema("constraints"),
         "weights": _weights_schema("constraint_weights", CONSTRAINT_NAMES),
         "custom": _Custom("custom_constraints"),
     },

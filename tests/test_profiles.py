@@ -220,3 +220,24 @@ def test_direct_construction_is_validated(changes: dict[str, Any], key: str) -> 
     # Any: the values are deliberately of the wrong type or out of range
     with pytest.raises(ProfileError, match=f"Profile: key '{key}'"):
         dataclasses.replace(load_profile("cautious"), **changes)
+
+
+def test_the_thresholds_table_is_the_one_source() -> None:
+    """scps.profiles.THRESHOLDS names every threshold once: the schema and 'scps profiles' are
+    built from it; the Profile fields, the built-in terms' parameters and the module docstring
+    are checked against it here."""
+    from scps import cli_profiles, profiles
+    from scps.terms import BUILTIN_TERMS
+
+    fields = {f.name: f for f in dataclasses.fields(profiles.Profile)}
+    for threshold in profiles.THRESHOLDS:
+        field = fields[threshold.name]
+        assert (field.default is dataclasses.MISSING) == threshold.required, threshold.name
+        schema = profiles.SCHEMA[threshold.table]
+        assert isinstance(schema, dict) and threshold.name in schema
+        assert threshold.users(), f"{threshold.name} is no built-in term's parameter"
+        assert threshold.column in cli_profiles.HEADER
+        table = str(profiles.__doc__).split(f"[{threshold.table}]\n", 1)[1]
+        assert f"    {threshold.name}{'*' if threshold.required else ''} = " in table
+    params = {p for term in BUILTIN_TERMS.values() for p in term.params}
+    assert params == {t.name for t in profiles.THRESHOLDS}
