@@ -209,6 +209,32 @@ def test_log_recorder_equals_scps_record(method: str, tiny_model: Path, short_en
         assert result.returncode == 0, (command, result.stderr)
 
 
+def test_log_recorder_writes_the_same_bytes_every_time(tiny_model: Path, short_env: Path,
+                                                      tmp_path: Path) -> None:
+    """The same loop gives byte-identical files, built by the recorder's EpisodeSteps (the
+    object scps record builds its episodes with)."""
+    from record.runner import rollout
+
+    built: list[int] = []
+    original = rollout.EpisodeSteps.record
+
+    def counting(self: rollout.EpisodeSteps) -> Any:
+        built.append(self.episode)
+        return original(self)
+
+    seeds = [5, 6]
+    paths = []
+    for name in ("a.mcap", "b.mcap"):
+        env = make_env(resolve_env(str(short_env))[1])
+        policy = SupervisedPolicy(tiny_model, Supervisor("efficient", method="naive"))
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(rollout.EpisodeSteps, "record", counting)
+            paths.append(_hand_loop(env, tmp_path / name, policy, seeds))
+    assert built == [0, 1, 0, 1]
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    assert [int(e.seed) for e in read_log(paths[0]).episodes] == seeds
+
+
 def test_log_recorder_misuse(tiny_model: Path, short_env: Path, tmp_path: Path) -> None:
     env = make_env(resolve_env(str(short_env))[1])
     policy = SupervisedPolicy(tiny_model, Supervisor())
