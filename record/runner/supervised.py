@@ -20,7 +20,7 @@ import numpy as np
 from record.agents.policy import FunctionAgent, QPolicy, load_agent
 from record.logs.metadata import policy_period_s
 from record.sim.scenes import scene_from_env
-from scps.errors import FieldError
+from scps.errors import FieldError, ScpsError
 from scps.history import EpisodeState
 from scps.scene import SceneBatch
 from scps.supervisor import Decision, Supervisor
@@ -103,13 +103,13 @@ class SupervisedPolicy:
         :attr:`state` is used and advanced to ``decision.next_state``.
 
         Raises:
-            ValueError: the profile has stateful terms and no episode was started
+            ScpsError: the profile has stateful terms and no episode was started
                 (:meth:`reset`).
         """
         inputs = {self.agent.output: self.agent(obs)}
         own = state is None and bool(self.supervisor.stateful_names)
         if own and self.state is None:
-            raise ValueError("SupervisedPolicy: the profile has stateful terms "
+            raise ScpsError("SupervisedPolicy: the profile has stateful terms "
                              f"({', '.join(self.supervisor.stateful_names)}); call "
                              "reset(dt_s=...) at each episode's start (act(obs, env) does it)")
         decision = self.supervisor.decide(scene, rng=self.rng if rng is None else rng,
