@@ -16,11 +16,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``scps record``."""
     from record.agents.policy import OUTPUTS
     from record.runner.config import BACKENDS, SIM_CHOICES, RunConfig
+    from record.sim.envs import NAMED_ENVS
     from scps.settings import METHODS
 
     d = RunConfig()
     add = parser.add_argument
-    add("--env", default=d.env, help="in-distribution | zero-shot | FILE.json of highway-env "
+    add("--env", default=d.env, help=f"{' | '.join(NAMED_ENVS)} | FILE.json of highway-env "
         f"overrides, keys as in docs/semantics.md ({d.env})")
     add("--method", default=d.method, help=f"{' | '.join(METHODS)} ({d.method})")
     add("--profile", default=d.profile, help=f"profile name or TOML path ({d.profile})")

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from record.agents.policy import OUTPUTS
+from record.sim.envs import IN_DISTRIBUTION_NAME
 from scps.errors import FieldError
 from scps.resources import shipped_path
 from scps.settings import DEFAULTS, ShapingSettings
@@ -127,7 +128,7 @@ class RunConfig:
         policy_output: what ``policy`` returns, one of ``record.agents.policy.OUTPUTS``.
     """
 
-    env: str = "in-distribution"
+    env: str = IN_DISTRIBUTION_NAME
     method: str = DEFAULTS.method
     profile: str = "cautious"
     delta: float = DEFAULTS.delta
