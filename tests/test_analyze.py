@@ -314,6 +314,7 @@ def test_paired_matches_scipy() -> None:
     assert stats.paired([1.0, np.nan, 3.0], [0.0, 1.0, 1.0]).n == 2
 
 
+@pytest.mark.slow  # 60 exact scipy signed-rank tests
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.integers(-4, 4), min_size=2, max_size=9))
 def test_signed_rank_matches_scipy(values: list[int]) -> None:

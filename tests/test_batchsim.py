@@ -246,6 +246,7 @@ def test_unsupported_configurations_named() -> None:
 
 
 # ------------------------------------------------------------------ scps record integration
+@pytest.mark.slow  # records every configuration of a small grid with both simulators
 def test_record_logs_byte_identical_whatever_the_simulator(tiny_model: Path, short_env: Path,
                                                            tmp_path: Path) -> None:
     zero_shot_short = tmp_path / "zs.json"

@@ -458,12 +458,19 @@ def test_unchanged_replay_reproduces_logged_bars(recorded_log: Path, tmp_path: P
 
 
 def test_failed_save_leaves_no_file(recorded_log: Path, tmp_path: Path,
-                                    monkeypatch: pytest.MonkeyPatch) -> None:
+                                    monkeypatch: pytest.MonkeyPatch,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """An unexpected error while saving is reported as a bug (exit 70) and leaves no file."""
     def broken(*args: object) -> None:
         raise RuntimeError("disk on fire")
 
     monkeypatch.setattr(viewer, "log_decision", broken)
     out = tmp_path / "broken.rrd"
+    assert main(["replay", str(recorded_log), "--save", str(out)]) == 70
+    assert "internal error (a bug in scps, please report it): RuntimeError: disk on fire" \
+        in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setenv("SCPS_DEBUG", "1")
     with pytest.raises(RuntimeError, match="disk on fire"):
         main(["replay", str(recorded_log), "--save", str(out)])
     assert list(tmp_path.iterdir()) == []
