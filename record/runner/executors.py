@@ -31,8 +31,6 @@ from record.runner.work import WorkUnit, init_worker, run_unit
 from scps import numerics
 from scps.errors import ScpsError
 
-#: the most worker processes a ProcessPool starts: four per core
-MAX_WORKERS = 4 * (os.cpu_count() or 1)
 #: seconds a stopping worker gets to exit before it is killed
 STOP_TIMEOUT_S = 5.0
 

@@ -22,8 +22,8 @@ from pathlib import Path
 
 from record.logs import metadata
 from record.logs.logfile import EpisodeRecord, LogWriter, partial_path
-from record.runner.config import RunConfig, Task
-from record.runner.executors import MAX_WORKERS, Executor, local_executor
+from record.runner.config import BACKENDS, MAX_WORKERS, SIM_CHOICES, RunConfig, Task
+from record.runner.executors import Executor, local_executor
 from record.runner.provenance import (
     SOURCE_ROOT,
     git_commit,
@@ -35,7 +35,6 @@ from record.runner.resume import configuration_differences, task_status
 from record.runner.summary import TaskSummary, summary_table
 from record.runner.work import (
     BATCH_ROWS,
-    SIM_CHOICES,
     agent_for,
     env_for,
     init_worker,
@@ -89,9 +88,6 @@ def validate_tasks(tasks: Sequence[Task]) -> dict[str, str]:
     for path in paths:
         check_name_fits(partial_path(path))  # a name too long fails before the work
     return hashes
-
-
-BACKENDS = ("local", "ray")
 
 
 def check_run_options(*, workers: int, backend: str) -> None:

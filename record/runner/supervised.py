@@ -21,6 +21,7 @@ import numpy as np
 from record.agents.policy import FunctionAgent, QPolicy, load_agent
 from record.logs.metadata import policy_period_s
 from record.sim.scenes import scene_from_env
+from scps.errors import FieldError, ScpsError
 from scps.history import EpisodeState, stack_states
 from scps.scene import SceneBatch
 from scps.supervisor import NUM_ACTIONS, Decision, Supervisor
@@ -40,7 +41,7 @@ def as_agent(agent: Any, *, output: str = "q_values") -> QPolicy | FunctionAgent
         output: what a callable returns, ``q_values`` or ``probs`` (ignored otherwise).
 
     Raises:
-        ValueError: anything else (ModelError for a bad zip).
+        FieldError: anything else (ModelError for a bad zip).
     """
     if isinstance(agent, QPolicy | FunctionAgent):
         return agent
@@ -48,7 +49,7 @@ def as_agent(agent: Any, *, output: str = "q_values") -> QPolicy | FunctionAgent
         return load_agent(agent)
     if callable(agent):
         return FunctionAgent(agent, output=output)
-    raise ValueError(f"agent must be an SB3 zip path, a loaded agent or a callable "
+    raise FieldError("agent", f"must be an SB3 zip path, a loaded agent or a callable "
                      f"obs -> q_values | probs, got {type(agent).__name__}")
 
 
@@ -78,7 +79,7 @@ class SupervisedPolicy:
                  Callable[[np.ndarray], Any], supervisor: Supervisor, *,
                  output: str = "q_values", rng: np.random.Generator | None = None) -> None:
         if not isinstance(supervisor, Supervisor):
-            raise ValueError(f"supervisor must be a scps.Supervisor, got {type(supervisor).__name__}")
+            raise FieldError("supervisor", f"must be a scps.Supervisor, got {type(supervisor).__name__}")
         self.agent = as_agent(agent, output=output)
         self.supervisor = supervisor
         self.rng = rng
@@ -103,13 +104,13 @@ class SupervisedPolicy:
         :attr:`state` is used and advanced to ``decision.next_state``.
 
         Raises:
-            ValueError: the profile has stateful terms and no episode was started
+            ScpsError: the profile has stateful terms and no episode was started
                 (:meth:`reset`).
         """
         inputs = {self.agent.output: self.agent(obs)}
         own = state is None and bool(self.supervisor.stateful_names)
         if own and self.state is None:
-            raise ValueError("SupervisedPolicy: the profile has stateful terms "
+            raise ScpsError("SupervisedPolicy: the profile has stateful terms "
                              f"({', '.join(self.supervisor.stateful_names)}); call "
                              "reset(dt_s=...) at each episode's start (act(obs, env) does it)")
         decision = self.supervisor.decide(scene, rng=self.rng if rng is None else rng,

@@ -18,13 +18,12 @@ from pathlib import Path
 from typing import Any
 
 from record.logs.logfile import EpisodeRecord
-from record.runner.config import RunConfig, Task
+from record.runner.config import SIM_CHOICES, RunConfig, Task
 from record.sim.envs import resolve_env
 from scps.errors import FieldError
 
 #: environments stepped together by the batch simulator (per process)
 BATCH_ROWS = 64
-SIM_CHOICES = ("auto", "batch", "highway-env")
 #: the most jobs in one batch-simulator unit (a worker's share is split into units this large)
 MAX_BATCH_UNIT = 4 * BATCH_ROWS
 
