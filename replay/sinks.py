@@ -245,8 +245,9 @@ def start_rerun(what: str, args: list[str], port: int, *, detach: bool) -> Start
     binary = _require_binary(what)
     log = tempfile.TemporaryFile("w+", prefix="scps-rerun-")  # noqa: SIM115 - outlives this call
     env = {**os.environ, "RERUN_APP_ONLY": "true"}
+    command = [str(binary), *args] if detach else _dies_with_this_process([str(binary), *args])
     try:
-        process = subprocess.Popen([str(binary), *args], stdin=subprocess.DEVNULL,
+        process = subprocess.Popen(command, stdin=subprocess.DEVNULL,
                                    stdout=log, stderr=log, env=env, start_new_session=detach)
     except OSError as err:
         log.close()
@@ -258,6 +259,27 @@ def start_rerun(what: str, args: list[str], port: int, *, detach: bool) -> Start
         stop(started)
         raise
     return started
+
+
+#: run by the interpreter before it becomes the viewer: ask Linux for SIGTERM when the parent
+#: (this process) dies, also of SIGKILL, then exec the viewer (the request survives exec); if
+#: the parent already died, do not start at all
+_PARENT_DEATH_SHIM = (
+    "import ctypes, os, signal, sys\n"
+    "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG\n"
+    "if os.getppid() != int(sys.argv[1]):\n"
+    "    sys.exit(0)\n"
+    "os.execv(sys.argv[2], sys.argv[2:])\n"
+)
+
+
+def _dies_with_this_process(command: list[str]) -> list[str]:
+    """``command`` wrapped so that the child ends when this process ends, however it ends (a
+    SIGKILL of ``scps replay --serve-web`` left its viewer server running). Linux only: the
+    command as is elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return command
+    return [sys.executable, "-c", _PARENT_DEATH_SHIM, str(os.getpid()), *command]
 
 
 def _wait_until_up(what: str, started: Started, port: int) -> None:

@@ -718,6 +718,32 @@ def test_serve_web(recorded_log: Path) -> None:
 
 
 @pytest.mark.skipif(sinks.viewer_binary() is None, reason="no rerun CLI")
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs /proc/net/tcp")
+def test_serve_web_server_ends_when_replay_is_killed(recorded_log: Path) -> None:
+    """SIGKILL of ``scps replay --serve-web`` (no handler runs) still ends its viewer server:
+    both ports stop listening within a bounded time."""
+    web, grpc = _free_port(), _free_port()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "scps.cli", "replay", str(recorded_log), "--serve-web",
+         "--web-port", str(web), "--grpc-port", str(grpc)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        line = ""
+        while "serving the Rerun web viewer" not in line:
+            assert time.monotonic() < deadline and process.poll() is None, process.stderr
+            line = process.stdout.readline() if process.stdout else ""
+        assert _listening_addresses(grpc) == {"127.0.0.1"}
+    finally:
+        process.kill()
+        process.wait(timeout=30)
+    deadline = time.monotonic() + 30
+    while _listening_addresses(web) or _listening_addresses(grpc):
+        assert time.monotonic() < deadline, "the viewer server outlived the killed replay"
+        time.sleep(0.2)
+
+
+@pytest.mark.skipif(sinks.viewer_binary() is None, reason="no rerun CLI")
 def test_connect_streams_to_a_running_viewer(recorded_log: Path, tmp_path: Path) -> None:
     """A headless ``rerun --port P --save FILE`` stands in for the viewer."""
     port, received = _free_port(), tmp_path / "received.rrd"
