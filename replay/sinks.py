@@ -21,6 +21,7 @@ the sending runs in-process and that one wait is not bounded.)
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import re
@@ -32,7 +33,7 @@ import sys
 import tempfile
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Literal
@@ -370,17 +371,26 @@ def web_url(sink: Sink) -> str:
 def save(path: Path, blueprint: rrb.Blueprint, log: LogFn, application_id: str = APP_ID) -> None:
     """Log a recording to an .rrd file, under a temporary name renamed when complete
     (:func:`scps.outputs.atomic_output`): an interrupted replay leaves no complete-looking file."""
-    try:
-        with atomic_output(path) as partial:
-            rec = new_recording(application_id)
+    with atomic_output(path) as partial:
+        rec = new_recording(application_id)
+        with _write_errors(path):
             rec.save(partial)
             rec.send_blueprint(blueprint, make_active=True, make_default=True)
-            try:
-                log(rec)
+        try:
+            log(rec)  # this project's code: an error in it is a bug, not a failed write
+            with _write_errors(path):
                 rec.flush()
-            finally:
-                rec.disconnect()
-    except RuntimeError as err:  # Rerun's file writer reports a failed write (a full disk) so
+        finally:
+            rec.disconnect()
+
+
+@contextlib.contextmanager
+def _write_errors(path: Path) -> Iterator[None]:
+    """Rerun's file writer reports a failed write (a full disk) as a RuntimeError from the
+    calls that reach it (``save``, ``flush``): one error line naming ``path``."""
+    try:
+        yield
+    except RuntimeError as err:
         raise ScpsError(f"cannot write {path}: {err} (is the disk full?); nothing was "
                         "saved") from None
 

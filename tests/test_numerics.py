@@ -156,9 +156,12 @@ def _copy_with(out: Path, **changes: str) -> Path:
     """The fixture written again as another experiment, with metadata ``changes``."""
     from record.logs.logfile import LogWriter
     from record.logs.logread import episode_records
+    from record.logs.metadata import DIGEST_KEY, digest
 
-    metadata = {k: v for k, v in read_log(FIXTURE).metadata.items() if k != "schema_version"}
-    with LogWriter(out, {**metadata, "experiment": "1", **changes}, view=False) as log:
+    changed = {**read_log(FIXTURE).metadata, "experiment": "1", **changes}
+    changed[DIGEST_KEY] = digest(changed)  # the writer keeps the record's schema_version
+    changed.pop("schema_version")
+    with LogWriter(out, changed, view=False) as log:
         for record in episode_records(FIXTURE):
             log.write_episode(record)
         log.mark_complete()
