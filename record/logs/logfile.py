@@ -86,32 +86,38 @@ def _check_columns(columns: Mapping[str, np.ndarray]) -> None:
         raise ValueError(f"episode record lacks the step column(s) {', '.join(missing)}")
 
 
-def _scene_message(columns: Mapping[str, np.ndarray], t: int, lo: int, hi: int) -> Any:
-    """Step ``t``'s Scene message; its vehicles are rows lo:hi of the ragged columns."""
-    values: dict[str, Any] = {}
-    for f in schema.fields_of(schema.Kind.VEHICLE, schema.Kind.SCENE_STEP, schema.Kind.SCENE_ROW):
-        column = columns[f"{schema.SCENE_PREFIX}{f.name}"]
-        values[f.name] = (column[lo:hi].tolist() if f.kind is schema.Kind.VEHICLE
-                          else column[t].tolist())
-    return schema.Scene(**values)
-
-
 def _step_messages(columns: Mapping[str, np.ndarray]) -> Iterator[Any]:
-    """The Step messages of an episode's columns, built field by field from the table."""
+    """The Step messages of an episode's columns, built field by field from the table (each
+    column turned into Python values once per episode, then indexed per step)."""
     counts = columns[schema.SCENE_COUNT]
-    offsets = np.concatenate([[0], np.cumsum(counts.astype(np.int64))])
+    offsets = np.concatenate([[0], np.cumsum(counts.astype(np.int64))]).tolist()
+    step_fields = schema.fields_of(schema.Kind.STEP, schema.Kind.ACTION, schema.Kind.OBSERVATION,
+                                   schema.Kind.SCENE)
+    scene_fields = schema.fields_of(schema.Kind.VEHICLE, schema.Kind.SCENE_STEP,
+                                    schema.Kind.SCENE_ROW)
+    values_of: dict[str, list[Any]] = {}
+    shapes: dict[str, list[int]] = {}
+    for f in step_fields:
+        if f.kind is schema.Kind.OBSERVATION:
+            column = columns[f.name]
+            values_of[f.name] = column.reshape(len(column), -1).tolist()
+            shapes[f.name] = list(column.shape[1:])
+        elif f.kind is not schema.Kind.SCENE:
+            values_of[f.name] = columns[f.name].tolist()
+    scene_of = {f.name: columns[f"{schema.SCENE_PREFIX}{f.name}"].tolist() for f in scene_fields}
+    vehicle = {f.name for f in scene_fields if f.kind is schema.Kind.VEHICLE}
     for t in range(len(counts)):
         values: dict[str, Any] = {}
-        for f in schema.fields_of(schema.Kind.STEP, schema.Kind.ACTION, schema.Kind.OBSERVATION,
-                                  schema.Kind.SCENE):
+        for f in step_fields:
             if f.kind is schema.Kind.SCENE:
-                values[f.name] = _scene_message(columns, t, offsets[t], offsets[t + 1])
+                lo, hi = offsets[t], offsets[t + 1]
+                values[f.name] = schema.Scene(**{
+                    name: (column[lo:hi] if name in vehicle else column[t])
+                    for name, column in scene_of.items()})
             elif f.kind is schema.Kind.OBSERVATION:
-                column = columns[f.name]
-                values[f.name] = schema.Tensor(values=column[t].ravel().tolist(),
-                                               shape=list(column.shape[1:]))
+                values[f.name] = schema.Tensor(values=values_of[f.name][t], shape=shapes[f.name])
             else:
-                values[f.name] = columns[f.name][t].tolist()
+                values[f.name] = values_of[f.name][t]
         yield schema.Step(**values)
 
 

@@ -22,6 +22,7 @@ bump).
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -183,8 +184,9 @@ FIELDS: tuple[LogField, ...] = (
 )
 
 
+@functools.cache
 def fields_of(*kinds: Kind) -> tuple[LogField, ...]:
-    """The fields of the given kinds, in table order."""
+    """The fields of the given kinds, in table order (cached: the writer asks per message)."""
     return tuple(f for f in FIELDS if f.kind in kinds)
 
 
