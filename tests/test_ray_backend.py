@@ -23,6 +23,8 @@ from record.runner.config import RunConfig, Task, task_path
 from record.runner.ray_backend import chunk_size
 from record.runner.run import run_tasks
 
+pytestmark = pytest.mark.slow  # the Ray backend: most tests here start a Ray instance
+
 ray = pytest.importorskip("ray", reason="the Ray backend's tests need ray (pip install -e '.[ray]')")
 
 WORKER_TITLE = b"ray::simulate_unit"

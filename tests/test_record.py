@@ -143,6 +143,7 @@ def _step_payloads(path: Path) -> list[bytes]:
                 if ch.topic == schema.STEP_TOPIC]
 
 
+@pytest.mark.slow  # starts worker processes
 def test_determinism_whatever_the_workers(tiny_model: Path, short_env: Path,
                                           tmp_path: Path) -> None:
     config = RunConfig(env=str(short_env), model=tiny_model, episodes=3, method="fixed")

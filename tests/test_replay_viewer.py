@@ -527,6 +527,7 @@ def test_connect_to_nothing_fails_at_once(recorded_log: Path,
     _one_error_line(capsys, f"no Rerun viewer answers at 127.0.0.1:{port}")
 
 
+@pytest.mark.slow  # waits out a connection timeout
 def test_connect_to_a_silent_server_is_refused(recorded_log: Path,
                                                capsys: pytest.CaptureFixture[str],
                                                monkeypatch: pytest.MonkeyPatch) -> None:

@@ -141,6 +141,7 @@ def exit_on_second_call(obs: object) -> list[float]:
 exit_on_second_call.calls = 0  # type: ignore[attr-defined]
 
 
+@pytest.mark.slow  # starts worker processes
 def test_a_policy_calling_os_exit_in_a_worker_fails_the_run(short_env: Path,
                                                            tmp_path: Path) -> None:
     config = RunConfig(env=str(short_env), episodes=6, policy=f"{__name__}:exit_on_second_call")

@@ -35,6 +35,7 @@ def test_train_writes_model_log_and_curve(tmp_path: Path, short_env: Path) -> No
     assert sum(int(r["length"]) for r in rows) <= 60
 
 
+@pytest.mark.slow  # trains twice
 def test_seeded_training_is_deterministic(tmp_path: Path, short_env: Path) -> None:
     a = train(_config(tmp_path / "a", short_env))
     b = train(_config(tmp_path / "b", short_env))
@@ -61,6 +62,7 @@ def test_bad_options(tmp_path: Path, short_env: Path) -> None:
         train(_config(tmp_path, short_env, timesteps=0))
 
 
+@pytest.mark.slow  # trains twice
 def test_training_identical_whatever_the_simulator(tmp_path: Path, short_env: Path) -> None:
     """--sim batch trains exactly as highway-env: same episodes, same weights."""
     runs = {sim: train(_config(tmp_path / sim, short_env), sim=sim)

@@ -71,6 +71,7 @@ def test_one_batched_environment_trains_bit_identically_to_before(
         (before.parent / "train_log.csv").read_text()
 
 
+@pytest.mark.slow  # trains twice
 def test_n_batched_environments_train_as_n_highway_env_environments(
         tmp_path: Path, short_env: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Against highway-env in a DummyVecEnv: the same episodes, returns and weights. Against
