@@ -28,20 +28,12 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
+
+from timing import best_time_s  # noqa: E402  (benchmarks/timing.py)
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "in-distribution_adaptive_cautious_3ep.mcap"
-
-
-def _best_s(work: Callable[[], object], repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        work()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def child(portable: bool, episodes: int, states: int) -> dict[str, float]:
@@ -70,17 +62,17 @@ def child(portable: bool, episodes: int, states: int) -> dict[str, float]:
             run_tasks([Task(config, 0, out)], workers=1, progress=False, sim="batch")
 
         record()  # warm-up: model, simulator and supervisor caches
-        times["record"] = _best_s(record, 2) / episodes
+        times["record"] = best_time_s(record, 2) / episodes
     contents, columns = read_columns(FIXTURE)
     settings = logged_settings(contents.metadata)
     many = tiled(columns, states)
     costs = logged_costs(many)
-    times["replay reshape"] = _best_s(lambda: reshape(many["probs_base"], costs, settings), 3) / states
+    times["replay reshape"] = best_time_s(lambda: reshape(many["probs_base"], costs, settings), 3) / states
     few = tiled(columns, states // 4)
     profile = load_profile("efficient")
-    times["replay recost"] = _best_s(lambda: recost(few, profile), 3) / (states // 4)
+    times["replay recost"] = best_time_s(lambda: recost(few, profile), 3) / (states // 4)
     probs, cost, violation = realistic_inputs(states, 0)
-    times["shaping"] = _best_s(lambda: shape(probs, cost=cost, violation=violation,
+    times["shaping"] = best_time_s(lambda: shape(probs, cost=cost, violation=violation,
                                              method="adaptive", delta=0.1), 3) / states
     return times
 

@@ -37,14 +37,14 @@ from pathlib import Path
 from typing import Any
 from unittest import mock
 
-import numpy as np
+from bench_batchsim import time_batch  # noqa: E402  (benchmarks/bench_batchsim.py)
 
 from record.logs import logfile, view
 from record.logs.logread import read_log
 from record.runner import rollout, run, work
 from record.runner.config import RunConfig, Task
 from record.sim.batchsim import BatchHighway
-from record.sim.envs import ENV_ID, NAMED_ENVS
+from record.sim.envs import NAMED_ENVS
 from scps.supervisor import Supervisor
 
 STAGES = ("simulate", "observe", "agent", "decide", "encode", "write", "other")
@@ -118,18 +118,7 @@ class StageClock:
 def simulator_arm(env: str, batch: int, steps: int) -> float:
     """Seconds for ``steps`` policy steps in each of ``batch`` rows, random actions."""
     with mock.patch.object(Supervisor, "decide_batch", _forbidden("supervisor")):
-        sim = BatchHighway(NAMED_ENVS[env], batch, env_id=ENV_ID)
-        rng = np.random.default_rng(0)
-        next_seed = batch
-        start = time.perf_counter()
-        sim.reset(list(range(batch)))
-        for _ in range(steps):
-            _, _, terminated, truncated, _ = sim.step(rng.integers(5, size=batch))
-            done = np.flatnonzero(terminated | truncated)
-            if len(done):
-                sim.reset(list(range(next_seed, next_seed + len(done))), done)
-                next_seed += len(done)
-        return time.perf_counter() - start
+        return time_batch(NAMED_ENVS[env], steps, batch)  # bench_batchsim's simulator arm
 
 
 def record_arm(task: Task, batch: int) -> float:

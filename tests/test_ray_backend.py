@@ -121,6 +121,16 @@ def _record_cmd(out: Path, model: Path, env: Path, *extra: str) -> list[str]:
             "--episodes", "2", "--experiments", "3", "--out", str(out), "--no-progress", *extra]
 
 
+def _kill_session_leftovers(session: int) -> None:
+    """SIGKILL whatever is left of the driver's session (Ray's processes), for 30 s at most."""
+    deadline = time.monotonic() + 30
+    while (left := _session_processes(session)) and time.monotonic() < deadline:
+        for pid in left:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        time.sleep(0.2)
+
+
 def _session_processes(session: int) -> list[int]:
     """Processes still alive in session ``session`` (what a killed driver left running)."""
     alive = []
@@ -153,11 +163,7 @@ def test_a_killed_driver_resumes_to_the_same_logs(tmp_path: Path, tiny_model: Pa
     finally:
         os.killpg(driver.pid, signal.SIGKILL)
         driver.wait(30)
-        deadline = time.monotonic() + 30
-        while (left := _session_processes(driver.pid)) and time.monotonic() < deadline:
-            for pid in left:
-                os.kill(pid, signal.SIGKILL)
-            time.sleep(0.2)
+        _kill_session_leftovers(driver.pid)
     assert len(list(out.rglob("*.mcap"))) < 6, "the driver finished before it was killed"
     before = (out / first).read_bytes()
     subprocess.run(_record_cmd(out, tiny_model, short_env, "--workers", "2"), check=True,
@@ -232,11 +238,7 @@ def test_sigterm_of_a_ray_run_exits_143_with_one_line(tmp_path: Path, tiny_model
         with contextlib.suppress(ProcessLookupError):  # none left: the driver stopped them
             os.killpg(driver.pid, signal.SIGKILL)
         driver.wait(30)
-        deadline = time.monotonic() + 30
-        while (left := _session_processes(driver.pid)) and time.monotonic() < deadline:
-            for pid in left:
-                os.kill(pid, signal.SIGKILL)
-            time.sleep(0.2)
+        _kill_session_leftovers(driver.pid)
     assert driver.returncode == 143, stderr
     assert stderr.strip().splitlines() == ["scps record: terminated"], stderr
     assert not out.exists() and len(read_log(partial_path(out)).episodes) >= 2

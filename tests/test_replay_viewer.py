@@ -681,6 +681,26 @@ def _listening_addresses(port: int) -> set[str]:
     return found
 
 
+def _serving(recorded_log: Path, web: int, grpc: int) -> tuple[subprocess.Popen[str], str]:
+    """``scps replay --serve-web`` started, once it has printed its 'serving' line (60 s at
+    most); the process and that line."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "scps.cli", "replay", str(recorded_log), "--serve-web",
+         "--web-port", str(web), "--grpc-port", str(grpc)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    line = ""
+    try:
+        while "serving the Rerun web viewer" not in line:
+            assert time.monotonic() < deadline and process.poll() is None, process.stderr
+            line = process.stdout.readline() if process.stdout else ""
+    except BaseException:
+        process.kill()
+        process.wait(timeout=30)
+        raise
+    return process, line
+
+
 def _stop(process: subprocess.Popen[str]) -> int:
     process.send_signal(signal.SIGINT)
     try:
@@ -697,16 +717,8 @@ def test_serve_web(recorded_log: Path) -> None:
     """``scps replay --serve-web``: the web viewer answers over HTTP, both servers listen on
     127.0.0.1 only, and Ctrl-C stops them with exit code 0."""
     web, grpc = _free_port(), _free_port()
-    process = subprocess.Popen(
-        [sys.executable, "-m", "scps.cli", "replay", str(recorded_log), "--serve-web",
-         "--web-port", str(web), "--grpc-port", str(grpc)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process, line = _serving(recorded_log, web, grpc)
     try:
-        deadline = time.monotonic() + 60
-        line = ""
-        while "serving the Rerun web viewer" not in line:
-            assert time.monotonic() < deadline and process.poll() is None, process.stderr
-            line = process.stdout.readline() if process.stdout else ""
         assert f"http://127.0.0.1:{web}/?url=" in line and f"%3A{grpc}%2Fproxy" in line
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as response:
             assert response.status == 200
@@ -724,16 +736,8 @@ def test_serve_web_server_ends_when_replay_is_killed(recorded_log: Path) -> None
     """SIGKILL of ``scps replay --serve-web`` (no handler runs) still ends its viewer server:
     both ports stop listening within a bounded time."""
     web, grpc = _free_port(), _free_port()
-    process = subprocess.Popen(
-        [sys.executable, "-m", "scps.cli", "replay", str(recorded_log), "--serve-web",
-         "--web-port", str(web), "--grpc-port", str(grpc)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process, _ = _serving(recorded_log, web, grpc)
     try:
-        deadline = time.monotonic() + 60
-        line = ""
-        while "serving the Rerun web viewer" not in line:
-            assert time.monotonic() < deadline and process.poll() is None, process.stderr
-            line = process.stdout.readline() if process.stdout else ""
         assert _listening_addresses(grpc) == {"127.0.0.1"}
     finally:
         process.kill()
