@@ -5,25 +5,14 @@ highway-env subprocesses do."""
 
 from __future__ import annotations
 
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import pytest
+from test_train import _config, _weights  # the same small training runs
 
 from record.agents import train as train_module
 from record.agents.train import DQN_HYPERPARAMETERS, TrainConfig, train
-
-
-def _weights(model: Path) -> bytes:
-    with zipfile.ZipFile(model) as archive:
-        return archive.read("policy.pth")
-
-
-def _config(out: Path, env: Path, **changes: Any) -> TrainConfig:
-    base = {"out": out, "timesteps": 60, "seed": 3, "env": str(env), "checkpoint_every": 30,
-            "learning_starts": 20}
-    return TrainConfig(**{**base, **changes})
 
 
 def _before_the_vecenv(config: TrainConfig, sim: str = "auto") -> Any:
